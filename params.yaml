@@ -1,0 +1,127 @@
+# The one hand-edited source of every setting. Each stage validates the sections it reads
+# against the typed schema in src/icil/config.py: an unknown key, a wrong type or an
+# out-of-range value stops the stage before any work, naming the key.
+# Change a value here (or `dvc exp run -S train.iterations=5000`) and `dvc repro` re-runs
+# exactly the stages that depend on it.
+
+grid:                       # the experiment grid (appendix E.1)
+  envs: [acrobot, cartpole, lunarlander]
+  methods: [bc, bc_irm]
+  n_traj: [1, 5, 10, 15, 20]  # trajectories per training environment
+  repetitions: 10
+  seed: 0                   # root seed of members, demonstrations and test environments
+
+envs:
+  acrobot: {gym_id: Acrobot-v1}
+  cartpole: {gym_id: CartPole-v1}
+  lunarlander: {gym_id: LunarLander-v3}   # v2 is removed from gymnasium 1.x (docs/deviations.md)
+
+spurious:                   # noise variables = factors x the last 3 state variables
+  n_noise: 3
+  source_dims: 3
+  train_factors: [1.0, 2.0]
+  test_factor_low: -1.0     # test factors ~ U(low, high), drawn once per repetition
+  test_factor_high: 1.0
+  orthogonal_test_matrix: false   # released code: random orthogonal test matrix
+  env_index_feature: false        # released code: environment index as a feature
+  state_noise_std: 0.0            # released code: 0.001
+  next_state_horizon: 1           # released code: 5
+
+experts:                    # Table 3 and the demonstrators (SB3, raw state)
+  table3_episodes: 1000
+  untrained_nets: 100       # the "random" row: greedy untrained 2x64 policy networks
+  random_baseline: untrained_network   # or uniform
+  seed: 0
+  agents:
+    acrobot:
+      algo: ppo
+      pretrained: null      # path to an SB3 .zip to skip training
+      max_timesteps: 1000000
+      target_return: -87.32
+      eval_every: 16384
+      eval_episodes: 50
+      n_envs: 16
+      normalize_obs: true
+      hyperparams: {n_steps: 256, gae_lambda: 0.94, gamma: 0.99, n_epochs: 4, ent_coef: 0.0}
+      paper_random: "-439.92 ± 13.14"
+      paper_expert: "-87.32 ± 12.02"
+    cartpole:
+      algo: dqn
+      pretrained: null
+      max_timesteps: 100000
+      target_return: 500.0
+      eval_every: 2500
+      eval_episodes: 50
+      n_envs: 1
+      normalize_obs: false
+      hyperparams:
+        learning_rate: 0.0023
+        batch_size: 64
+        buffer_size: 100000
+        learning_starts: 1000
+        gamma: 0.99
+        target_update_interval: 10
+        train_freq: 256
+        gradient_steps: 128
+        exploration_fraction: 0.16
+        exploration_final_eps: 0.04
+        policy_kwargs: {net_arch: [256, 256]}
+      paper_random: "19.12 ± 1.76"
+      paper_expert: "500.00 ± 0.00"
+    lunarlander:
+      algo: ppo
+      pretrained: null
+      max_timesteps: 3000000
+      target_return: 271.71
+      eval_every: 49152
+      eval_episodes: 20
+      n_envs: 16
+      normalize_obs: false
+      hyperparams: {n_steps: 1024, batch_size: 64, gae_lambda: 0.98, gamma: 0.999, n_epochs: 4, ent_coef: 0.01}
+      paper_random: "-452.22 ± 61.24"
+      paper_expert: "271.71 ± 17.88"
+
+demos:
+  trajectories_per_env: 200   # 10 disjoint repetitions x max n_traj (20)
+
+train:                      # appendix E.2, shared by every method
+  iterations: 10000
+  batch_size: 64
+  learning_rate: 0.001
+  hidden: [64, 64]
+  activation: elu
+  log_every: 100
+  on_nonfinite: error       # or mark_failed
+
+methods:
+  bc: {}
+  bc_irm:
+    bc: {}
+    irm:
+      penalty_weight: 10.0
+      anneal_iters: 1000
+      anneal_weight: 1.0
+      rescale: true
+
+evaluate:
+  test_episodes: 300
+  train_episodes: 300       # in training environment 0 (Figure 6)
+  chunk_slots: 5000
+
+report:
+  n_boot: 2000
+  confidence: 0.95
+  seed: 0
+  figure6_env: cartpole
+  figure6_methods: [bc, bc_irm, icil]
+
+# Where to run: never changes results, so no stage lists these as DVC params.
+runtime:
+  torch_threads: 1
+  workers: 2
+  device: cpu
+  progress: true
+
+tracking:
+  enabled: true
+  experiment_prefix: icil

@@ -1,0 +1,322 @@
+"""The typed schema of ``params.yaml`` and its validation.
+
+Every stage reads the sections it needs through :func:`load_params`. Each section is an
+OmegaConf structured config (a dataclass below): an unknown key, a wrong type or an
+out-of-range value raises :class:`ConfigError` naming the key, before any work is done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, TypeVar
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A params.yaml key is unknown, mistyped or out of range."""
+
+
+def bounded(default: Any, *, ge: float | None = None, gt: float | None = None,
+            le: float | None = None, lt: float | None = None,
+            choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+    """A dataclass field with range / choice constraints checked by :func:`validate`."""
+    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices, "doc": doc}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass
+class GridConfig:
+    """The experiment grid: which environments and methods, and the member axis."""
+
+    envs: list[str] = bounded(["acrobot", "cartpole", "lunarlander"], doc="control tasks (keys of `envs`)")
+    methods: list[str] = bounded(["bc", "bc_irm"], doc="methods (keys of `methods`)")
+    n_traj: list[int] = bounded([1, 5, 10, 15, 20], doc="trajectories per training environment")
+    repetitions: int = bounded(10, ge=1, doc="independent repetitions per (env, method, n_traj)")
+    seed: int = bounded(0, ge=0, doc="root seed; every member, demonstration and test factor derives from it")
+
+
+@dataclass
+class EnvConfig:
+    """One control task."""
+
+    gym_id: str = "CartPole-v1"
+
+
+@dataclass
+class SpuriousConfig:
+    """Appendix E.1: spurious noise variables appended to the state.
+
+    Noise variable j is ``factor_j * s[-source_dims + (j mod source_dims)]``.
+    """
+
+    n_noise: int = bounded(3, ge=0, doc="number of noise variables (Figure 7: 3, 6, 9, 12)")
+    source_dims: int = bounded(3, ge=1, doc="the last k state variables the noise variables copy")
+    train_factors: list[float] = bounded([1.0, 2.0], doc="multiplicative factor of each training environment")
+    test_factor_low: float = -1.0
+    test_factor_high: float = 1.0
+    orthogonal_test_matrix: bool = bounded(False, doc="released code: a random orthogonal test matrix instead of U(low, high) factors")
+    env_index_feature: bool = bounded(False, doc="released code: append the environment index (train 0, 1, ...; test 3) as a feature")
+    state_noise_std: float = bounded(0.0, ge=0.0, doc="released code: N(0, std^2) on the copied state variables (0.001)")
+    next_state_horizon: int = bounded(1, ge=1, doc="released code: next observation h steps ahead, every h-th step kept (5)")
+
+
+@dataclass
+class ExpertAgentConfig:
+    """The expert of one task (an SB3 agent trained on the raw state, or a given .zip)."""
+
+    algo: str = bounded("ppo", choices=("ppo", "dqn"))
+    pretrained: Optional[str] = bounded(None, doc="path to an existing SB3 .zip; skips training")
+    pretrained_vecnormalize: Optional[str] = None
+    max_timesteps: int = bounded(1_000_000, ge=1)
+    target_return: float = 0.0
+    eval_every: int = bounded(10_000, ge=1)
+    eval_episodes: int = bounded(50, ge=1)
+    n_envs: int = bounded(1, ge=1)
+    normalize_obs: bool = False
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+    paper_random: str = ""
+    paper_expert: str = ""
+
+
+@dataclass
+class ExpertsConfig:
+    """Stage `experts`: train the demonstrators and measure Table 3."""
+
+    table3_episodes: int = bounded(1000, ge=1, doc="episodes for each Table 3 average")
+    untrained_nets: int = bounded(100, ge=1, doc="untrained policy networks the random baseline averages over")
+    random_baseline: str = bounded("untrained_network", choices=("untrained_network", "uniform"),
+                                   doc="which random policy defines scaled return 0")
+    seed: int = bounded(0, ge=0)
+    agents: dict[str, ExpertAgentConfig] = field(default_factory=dict)
+
+
+@dataclass
+class DemosConfig:
+    """Stage `demos`: expert trajectories per training environment."""
+
+    trajectories_per_env: int = bounded(200, ge=1, doc="pool size; must be >= repetitions * max(n_traj)")
+
+
+@dataclass
+class TrainConfig:
+    """Stage `train`: the shared optimisation settings (appendix E.2)."""
+
+    iterations: int = bounded(10_000, ge=1)
+    batch_size: int = bounded(64, ge=1, doc="transitions per member per iteration, split evenly over training environments")
+    learning_rate: float = bounded(1e-3, gt=0.0)
+    hidden: list[int] = bounded([64, 64], doc="policy network hidden widths")
+    activation: str = bounded("elu", choices=("elu", "relu", "tanh"))
+    log_every: int = bounded(100, ge=1, doc="iterations between recorded training-curve points")
+    on_nonfinite: str = bounded("error", choices=("error", "mark_failed"),
+                                doc="a member whose loss is non-finite stops the run, or is marked failed")
+
+
+@dataclass
+class IRMConfig:
+    """IRMv1 (appendix D): sum_e R_e + lambda * (dR_e/dw at w=1)^2."""
+
+    penalty_weight: float = bounded(10.0, ge=0.0, doc="lambda after annealing")
+    anneal_iters: int = bounded(1000, ge=0, doc="iterations with weight `anneal_weight` before lambda applies")
+    anneal_weight: float = bounded(1.0, ge=0.0)
+    rescale: bool = bounded(True, doc="divide the loss by lambda once it applies (as in Arjovsky et al.'s code)")
+
+
+@dataclass
+class EvaluateConfig:
+    """Stage `evaluate`: rollouts of every member."""
+
+    test_episodes: int = bounded(300, ge=1)
+    train_episodes: int = bounded(300, ge=0, doc="episodes in training environment 0 (Figure 6); 0 to skip")
+    chunk_slots: int = bounded(5000, ge=1, doc="episodes stepped together (memory bound for pooled envs)")
+
+
+@dataclass
+class ReportConfig:
+    """Stage `report`: figures and tables."""
+
+    n_boot: int = bounded(2000, ge=10)
+    confidence: float = bounded(0.95, gt=0.0, lt=1.0)
+    seed: int = 0
+    figure6_env: str = "cartpole"
+    figure6_methods: list[str] = bounded(["bc", "bc_irm", "icil"])
+
+
+@dataclass
+class RuntimeConfig:
+    """Where to run. Never changes results, so no stage lists it as a DVC param."""
+
+    torch_threads: int = bounded(1, ge=1)
+    workers: int = bounded(2, ge=1, doc="processes the members of a train/evaluate stage are split over")
+    device: str = bounded("cpu", choices=("cpu",))
+    progress: bool = True
+
+
+@dataclass
+class TrackingConfig:
+    """MLflow. The store is sqlite:///<repo>/mlflow.db unless MLFLOW_TRACKING_URI is set."""
+
+    enabled: bool = True
+    experiment_prefix: str = "icil"
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_value(path: str, value: Any, meta: dict[str, Any]) -> None:
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"params.yaml key '{path}': {value!r} is not one of {list(choices)}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    for op, bound, ok in (
+        (">=", meta.get("ge"), lambda v, b: v >= b),
+        (">", meta.get("gt"), lambda v, b: v > b),
+        ("<=", meta.get("le"), lambda v, b: v <= b),
+        ("<", meta.get("lt"), lambda v, b: v < b),
+    ):
+        if bound is not None and not ok(value, bound):
+            raise ConfigError(f"params.yaml key '{path}': must be {op} {bound}, got {value!r}")
+
+
+def validate(obj: Any, path: str) -> None:
+    """Check every bounded field of the dataclass tree ``obj``; ``path`` is its params key."""
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            _check_value(f"{path}.{f.name}", value, dict(f.metadata))
+            validate(value, f"{path}.{f.name}")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            validate(v, f"{path}.{k}")
+
+
+def parse_section(raw: Any, schema: type[T], path: str) -> T:
+    """Merge ``raw`` (a mapping from params.yaml) onto ``schema``'s defaults and validate it."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, (dict, DictConfig)):
+        raise ConfigError(f"params.yaml key '{path}': expected a mapping, got {type(raw).__name__}")
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(schema), raw)
+        obj = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or ""
+        full = f"{path}.{key}" if key else path
+        msg = str(err).splitlines()[0]
+        raise ConfigError(f"params.yaml key '{full}': {msg}") from None
+    validate(obj, path)
+    return obj  # type: ignore[return-value]
+
+
+def read_params(path: Path) -> dict[str, Any]:
+    """The whole params file as plain containers (interpolations resolved)."""
+    if not path.exists():
+        raise ConfigError(f"params file not found: {path}")
+    try:
+        cfg = OmegaConf.load(path)
+        data = OmegaConf.to_container(cfg, resolve=True)
+    except Exception as err:  # yaml or interpolation errors
+        raise ConfigError(f"cannot read params file {path}: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"params file {path} must hold a mapping at the top level")
+    return data
+
+
+SECTIONS: dict[str, type] = {
+    "grid": GridConfig,
+    "spurious": SpuriousConfig,
+    "experts": ExpertsConfig,
+    "demos": DemosConfig,
+    "train": TrainConfig,
+    "evaluate": EvaluateConfig,
+    "report": ReportConfig,
+    "runtime": RuntimeConfig,
+    "tracking": TrackingConfig,
+}
+"""Top-level sections with a fixed schema; `envs` and `methods` are keyed by name."""
+
+FREE_SECTIONS = ("envs", "methods")
+
+
+@dataclass(frozen=True)
+class Params:
+    """The validated params file. Sections a stage does not need are still validated."""
+
+    grid: GridConfig
+    envs: dict[str, EnvConfig]
+    spurious: SpuriousConfig
+    experts: ExpertsConfig
+    demos: DemosConfig
+    train: TrainConfig
+    methods: dict[str, Any]
+    evaluate: EvaluateConfig
+    report: ReportConfig
+    runtime: RuntimeConfig
+    tracking: TrackingConfig
+
+    def env(self, name: str) -> EnvConfig:
+        if name not in self.envs:
+            raise ConfigError(f"params.yaml key 'envs.{name}': unknown environment (have {sorted(self.envs)})")
+        return self.envs[name]
+
+    def method(self, name: str) -> Any:
+        if name not in self.methods:
+            raise ConfigError(f"params.yaml key 'methods.{name}': unknown method (have {sorted(self.methods)})")
+        return self.methods[name]
+
+
+def load_params(path: Path | str = "params.yaml") -> Params:
+    """Read and validate the whole params file (every section, so a typo anywhere stops early)."""
+    from icil.methods.registry import method_schema
+
+    path = Path(path)
+    data = read_params(path)
+    unknown = sorted(set(data) - set(SECTIONS) - set(FREE_SECTIONS))
+    if unknown:
+        raise ConfigError(f"params.yaml key '{unknown[0]}': unknown section "
+                          f"(known: {sorted([*SECTIONS, *FREE_SECTIONS])})")
+    parsed = {name: parse_section(data.get(name), schema, name) for name, schema in SECTIONS.items()}
+    envs = {k: parse_section(v, EnvConfig, f"envs.{k}") for k, v in (data.get("envs") or {}).items()}
+    methods = {k: parse_section(v, method_schema(k, f"methods.{k}"), f"methods.{k}")
+               for k, v in (data.get("methods") or {}).items()}
+    params = Params(envs=envs, methods=methods, **parsed)
+    _cross_check(params)
+    return params
+
+
+def _cross_check(p: Params) -> None:
+    for i, env in enumerate(p.grid.envs):
+        if env not in p.envs:
+            raise ConfigError(f"params.yaml key 'grid.envs[{i}]': {env!r} has no section under 'envs'")
+        if env not in p.experts.agents:
+            raise ConfigError(f"params.yaml key 'grid.envs[{i}]': {env!r} has no section under 'experts.agents'")
+    for i, method in enumerate(p.grid.methods):
+        if method not in p.methods:
+            raise ConfigError(f"params.yaml key 'grid.methods[{i}]': {method!r} has no section under 'methods'")
+    for i, n in enumerate(p.grid.n_traj):
+        if n < 1:
+            raise ConfigError(f"params.yaml key 'grid.n_traj[{i}]': must be >= 1, got {n}")
+    need = p.grid.repetitions * max(p.grid.n_traj)
+    if p.demos.trajectories_per_env < need:
+        raise ConfigError(
+            f"params.yaml key 'demos.trajectories_per_env': {p.demos.trajectories_per_env} is too few for "
+            f"{p.grid.repetitions} disjoint repetitions of n_traj={max(p.grid.n_traj)} (need {need})")
+    if len(p.spurious.train_factors) < 2:
+        raise ConfigError("params.yaml key 'spurious.train_factors': need at least 2 training environments")
+    n_envs = len(p.spurious.train_factors)
+    if p.train.batch_size % n_envs:
+        raise ConfigError(f"params.yaml key 'train.batch_size': {p.train.batch_size} is not divisible by "
+                          f"the {n_envs} training environments")
+    if p.spurious.test_factor_low > p.spurious.test_factor_high:
+        raise ConfigError("params.yaml key 'spurious.test_factor_low': greater than test_factor_high")

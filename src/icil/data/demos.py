@@ -1,0 +1,141 @@
+"""The versioned on-disk demonstration format (one ``.npz`` per task) and per-member selection.
+
+Layout (N transitions, P episodes, D observation dims, S raw-state dims):
+
+=====================  =============  =====================================================
+array                  shape / dtype  meaning
+=====================  =============  =====================================================
+observations           [N, D] f32     state followed by the spurious noise variables
+next_observations      [N, D] f32     the observation ``next_state_horizon`` steps later
+states                 [N, S] f32     the raw state behind ``observations``
+actions                [N] i64        the expert's action
+env_ids                [N] i64        training environment of the transition
+episode_ids            [N] i64        index into the episode arrays below
+episode_env            [P] i64        training environment of each episode
+episode_rank           [P] i64        position of the episode in its environment's pool
+episode_returns        [P] f64        undiscounted return of the episode
+episode_lengths        [P] i64        steps of the episode
+=====================  =============  =====================================================
+
+``meta`` (a JSON string in the archive) holds the format version, the task, and the factor
+matrices of the training environments.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_VERSION = 1
+ARRAYS: dict[str, tuple[int, str]] = {
+    "observations": (2, "f"), "next_observations": (2, "f"), "states": (2, "f"),
+    "actions": (1, "i"), "env_ids": (1, "i"), "episode_ids": (1, "i"),
+    "episode_env": (1, "i"), "episode_rank": (1, "i"),
+    "episode_returns": (1, "f"), "episode_lengths": (1, "i"),
+}
+PER_TRANSITION = ("observations", "next_observations", "states", "actions", "env_ids", "episode_ids")
+PER_EPISODE = ("episode_env", "episode_rank", "episode_returns", "episode_lengths")
+
+
+class DemoFormatError(ValueError):
+    """A demonstration file is missing, corrupt, or of another format version."""
+
+
+@dataclass(frozen=True)
+class Demonstrations:
+    """Expert transitions of every training environment of one task (shapes in the module doc)."""
+
+    observations: np.ndarray
+    next_observations: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    env_ids: np.ndarray
+    episode_ids: np.ndarray
+    episode_env: np.ndarray
+    episode_rank: np.ndarray
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    meta: dict[str, Any]
+
+    @property
+    def n_envs(self) -> int:
+        return int(self.episode_env.max()) + 1
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations.shape[1]
+
+    def episodes_per_env(self) -> np.ndarray:
+        """Episodes in each training environment's pool, int64 [E]."""
+        return np.bincount(self.episode_env, minlength=self.n_envs)
+
+    def select(self, env: int, ranks: range) -> np.ndarray:
+        """Transition indices (int64 [n]) of environment ``env``'s episodes whose rank is in ``ranks``."""
+        wanted = np.flatnonzero((self.episode_env == env) & np.isin(self.episode_rank, np.asarray(ranks)))
+        if len(wanted) != len(ranks):
+            raise DemoFormatError(
+                f"environment {env} has {int((self.episode_env == env).sum())} episodes; "
+                f"ranks {ranks.start}..{ranks.stop - 1} were asked for")
+        return np.flatnonzero(np.isin(self.episode_ids, wanted))
+
+
+def save(demos: Demonstrations, path: Path) -> None:
+    """Write ``demos`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {**demos.meta, "format_version": FORMAT_VERSION}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, meta=np.array(json.dumps(meta)),
+                     **{k: getattr(demos, k) for k in ARRAYS})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load(path: Path) -> Demonstrations:
+    """Read and check a demonstration file; any problem raises :class:`DemoFormatError` naming it."""
+    if not path.exists():
+        raise DemoFormatError(f"demonstration file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            contents = {k: archive[k] for k in archive.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise DemoFormatError(f"cannot read demonstration file {path}: {err}") from None
+    missing = sorted((set(ARRAYS) | {"meta"}) - set(contents))
+    if missing:
+        raise DemoFormatError(f"demonstration file {path} lacks arrays {missing}")
+    meta = json.loads(str(contents.pop("meta")))
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DemoFormatError(f"demonstration file {path} has format version {meta.get('format_version')}, "
+                              f"expected {FORMAT_VERSION}; re-run the demos stage")
+    for name, (ndim, kind) in ARRAYS.items():
+        arr = contents[name]
+        if arr.ndim != ndim or arr.dtype.kind != kind:
+            raise DemoFormatError(f"demonstration file {path}: array {name!r} has shape {arr.shape} "
+                                  f"and dtype {arr.dtype}, expected {ndim}-d of kind {kind!r}")
+    for group in (PER_TRANSITION, PER_EPISODE):
+        sizes = {name: len(contents[name]) for name in group}
+        if len(set(sizes.values())) != 1:
+            raise DemoFormatError(f"demonstration file {path}: arrays disagree in length: {sizes}")
+    if contents["episode_ids"].size and contents["episode_ids"].max() >= len(contents["episode_env"]):
+        raise DemoFormatError(f"demonstration file {path}: episode_ids point past the episode table")
+    return Demonstrations(meta=meta, **contents)
+
+
+def transitions(obs: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pair observations [T+1, D] of one episode into (start index [n], target index [n]).
+
+    Horizon 1 gives every step (o_t, o_{t+1}); horizon h keeps every h-th step with o_{t+h}
+    (the released code's ``SAMPLING_RATE``).
+    """
+    starts = np.arange(0, len(obs) - horizon, horizon)
+    return starts, starts + horizon

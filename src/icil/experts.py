@@ -1,0 +1,293 @@
+"""Train, save, load and batch-query the SB3 demonstrators (DQN / PPO on the raw state)."""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import json
+import os
+import pickle
+import time
+import zipfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import DQN, PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.utils import LinearSchedule
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization
+from tqdm import tqdm
+
+ALGOS: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "ppo": PPO}
+
+MODEL_FILE = "model.zip"
+VECNORMALIZE_FILE = "vecnormalize.pkl"
+
+_SCHEDULE_KEYS = ("learning_rate", "clip_range")
+_RESERVED_KEYS = ("env", "seed", "device", "verbose", "_init_setup_model")
+_MAX_EVAL_ENVS = 10
+_EVAL_SEED_OFFSET = 10_000
+
+
+@dataclass(frozen=True)
+class ExpertTrainResult:
+    """Outcome of `train_expert`.
+
+    `kept_timesteps` is when the saved model was taken: the stopping point if
+    `reached_target`, else the best periodic evaluation.
+    `eval_history` holds (timesteps, mean return, std return) per evaluation.
+    """
+
+    timesteps: int
+    reached_target: bool
+    best_eval_mean: float
+    kept_timesteps: int
+    eval_history: list[tuple[int, float, float]]
+    wall_seconds: float
+
+
+def _plain(value: Any) -> Any:
+    """Deep-convert mappings / sequences (e.g. OmegaConf containers) to dict / list."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, Sequence) and not isinstance(value, str):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _parse_schedule(key: str, value: Any) -> Any:
+    """`"lin_1e-3"` -> schedule decaying linearly from 1e-3 (progress 1) to 0 (progress 0)."""
+    if not (isinstance(value, str) and value.startswith("lin_")):
+        return value
+    try:
+        start = float(value[len("lin_") :])
+    except ValueError as err:
+        raise ValueError(f"hyperparameter {key!r}: bad linear schedule {value!r} (want e.g. 'lin_1e-3')") from err
+    return LinearSchedule(start, 0.0, 1.0)
+
+
+def build_kwargs(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
+    """Check YAML-style hyperparameters against the SB3 constructor and resolve schedules."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; expected one of {sorted(ALGOS)}")
+    accepted = set(inspect.signature(ALGOS[algo].__init__).parameters) - {"self", *_RESERVED_KEYS}
+    kwargs: dict[str, Any] = {"policy": "MlpPolicy"}
+    for key, value in _plain(hyperparams).items():
+        if key in _RESERVED_KEYS:
+            raise ValueError(f"hyperparameter {key!r} is set by train_expert, not by hyperparams")
+        if key not in accepted:
+            raise ValueError(f"unknown {algo.upper()} hyperparameter {key!r}")
+        kwargs[key] = _parse_schedule(key, value) if key in _SCHEDULE_KEYS else value
+    return kwargs
+
+
+def _atomic_save(save: Callable[[Path], None], path: Path) -> None:
+    """Run `save(tmp)` on a temp file beside `path`, fsync it, then rename it onto `path`."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        save(tmp)
+        with tmp.open("rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+class _Progress(BaseCallback):
+    """tqdm bar over environment steps."""
+
+    def __init__(self, total: int) -> None:
+        super().__init__()
+        self._total = total
+        self._bar: tqdm | None = None
+
+    def _on_training_start(self) -> None:
+        self._bar = tqdm(total=self._total, unit="step", dynamic_ncols=True)
+
+    def _on_step(self) -> bool:
+        assert self._bar is not None
+        self._bar.update(self.num_timesteps - self._bar.n)
+        return True
+
+    def _on_training_end(self) -> None:
+        assert self._bar is not None
+        self._bar.close()
+
+
+class _EvalStop(BaseCallback):
+    """Evaluate every `eval_every` env steps; stop at the first mean >= target; snapshot the best."""
+
+    def __init__(self, eval_env: VecEnv, eval_every: int, eval_episodes: int, target_return: float) -> None:
+        super().__init__()
+        self.eval_env = eval_env
+        self.eval_every = eval_every
+        self.eval_episodes = eval_episodes
+        self.target_return = target_return
+        self.history: list[tuple[int, float, float]] = []
+        self.reached = False
+        self.best_mean = -np.inf
+        self.best_timesteps = 0
+        self._best_state: tuple[dict[str, torch.Tensor], Any] | None = None
+        self._next_eval = eval_every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps < self._next_eval:
+            return True
+        self._next_eval = (self.num_timesteps // self.eval_every + 1) * self.eval_every
+        self.evaluate()
+        return not self.reached
+
+    def evaluate(self) -> None:
+        """Evaluate the current policy with the training obs normalisation frozen."""
+        train_env = self.model.get_env()
+        assert train_env is not None
+        sync_envs_normalization(train_env, self.eval_env)
+        mean, std = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.eval_episodes, deterministic=True)
+        self.history.append((self.num_timesteps, float(mean), float(std)))
+        self.reached = bool(mean >= self.target_return)
+        if mean > self.best_mean:
+            self.best_mean, self.best_timesteps = float(mean), self.num_timesteps
+            obs_rms = copy.deepcopy(train_env.obs_rms) if isinstance(train_env, VecNormalize) else None
+            self._best_state = (copy.deepcopy(self.model.policy.state_dict()), obs_rms)
+
+    def restore_best(self) -> None:
+        """Put the best evaluated weights (and obs statistics) back into the model."""
+        assert self._best_state is not None
+        state, obs_rms = self._best_state
+        self.model.policy.load_state_dict(state)
+        train_env = self.model.get_env()
+        if isinstance(train_env, VecNormalize):
+            train_env.obs_rms = obs_rms
+
+
+def train_expert(
+    env_id: str,
+    algo: str,
+    hyperparams: Mapping[str, Any],
+    max_timesteps: int,
+    target_return: float,
+    eval_every: int,
+    eval_episodes: int,
+    seed: int,
+    n_envs: int,
+    normalize_obs: bool,
+    out_dir: Path,
+    progress: bool = True,
+) -> ExpertTrainResult:
+    """Train an SB3 expert from scratch until a periodic evaluation reaches `target_return`.
+
+    Stale outputs are removed first; then `out_dir/vecnormalize.pkl` (if `normalize_obs`) and
+    `out_dir/model.zip` are written atomically, model.zip last, so its presence marks a finished run.
+    """
+    if max_timesteps <= 0 or eval_every <= 0 or eval_episodes <= 0 or n_envs <= 0:
+        raise ValueError("max_timesteps, eval_every, eval_episodes and n_envs must be positive")
+    kwargs = build_kwargs(algo, hyperparams)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model_path, vecnorm_path = out_dir / MODEL_FILE, out_dir / VECNORMALIZE_FILE
+    model_path.unlink(missing_ok=True)
+    vecnorm_path.unlink(missing_ok=True)
+
+    start = time.perf_counter()
+    env: VecEnv = make_vec_env(env_id, n_envs=n_envs, seed=seed)
+    eval_env: VecEnv = make_vec_env(env_id, n_envs=min(eval_episodes, _MAX_EVAL_ENVS), seed=seed + _EVAL_SEED_OFFSET)
+    if normalize_obs:
+        env = VecNormalize(env, norm_obs=True, norm_reward=False)
+        eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
+    try:
+        model = ALGOS[algo](env=env, seed=seed, device="cpu", verbose=0, **kwargs)
+        evaluator = _EvalStop(eval_env, eval_every, eval_episodes, target_return)
+        callbacks: list[BaseCallback] = [evaluator] + ([_Progress(max_timesteps)] if progress else [])
+        model.learn(total_timesteps=max_timesteps, callback=CallbackList(callbacks))
+        if not evaluator.reached and (not evaluator.history or evaluator.history[-1][0] != model.num_timesteps):
+            evaluator.evaluate()  # the final model counts as a candidate too
+        kept = model.num_timesteps
+        if not evaluator.reached:
+            evaluator.restore_best()
+            kept = evaluator.best_timesteps
+        if isinstance(env, VecNormalize):
+            _atomic_save(lambda p: env.save(str(p)), vecnorm_path)
+        _atomic_save(lambda p: model.save(p), model_path)
+    finally:
+        env.close()
+        eval_env.close()
+    return ExpertTrainResult(
+        timesteps=int(model.num_timesteps),
+        reached_target=bool(evaluator.reached),
+        best_eval_mean=evaluator.best_mean,
+        kept_timesteps=int(kept),
+        eval_history=evaluator.history,
+        wall_seconds=time.perf_counter() - start,
+    )
+
+
+def _detect_algo(model_path: Path) -> type[BaseAlgorithm]:
+    """Read the policy class module from an SB3 zip's `data` entry -> DQN or PPO."""
+    try:
+        with zipfile.ZipFile(model_path) as archive:
+            data = json.loads(archive.read("data"))
+        module = data["policy_class"]["__module__"]
+    except (zipfile.BadZipFile, KeyError, TypeError, ValueError, OSError) as err:
+        raise ValueError(f"{model_path}: not a readable SB3 model zip ({err})") from err
+    if module.startswith("stable_baselines3.dqn."):
+        return DQN
+    if module.startswith("stable_baselines3.common.policies"):
+        return PPO
+    raise ValueError(f"{model_path}: policy {module} is neither a DQN nor a PPO (actor-critic) policy")
+
+
+class ExpertPolicy:
+    """A loaded SB3 expert acting deterministically on batches of raw states."""
+
+    def __init__(self, model: BaseAlgorithm, vecnormalize: VecNormalize | None) -> None:
+        self.model = model
+        self.vecnormalize = vecnormalize
+
+    @property
+    def state_dim(self) -> int:
+        """S, the length of one raw state."""
+        shape = self.model.observation_space.shape
+        assert shape is not None and len(shape) == 1
+        return int(shape[0])
+
+    @classmethod
+    def load(cls, model_path: Path, vecnormalize_path: Path | None = None) -> ExpertPolicy:
+        """Load a DQN or PPO `.zip` and, optionally, the saved VecNormalize statistics."""
+        model_path = Path(model_path)
+        if not model_path.is_file():
+            raise FileNotFoundError(f"expert model not found: {model_path}")
+        algo = _detect_algo(model_path)
+        try:
+            model = algo.load(model_path, device="cpu")
+        except Exception as err:
+            raise ValueError(f"{model_path}: could not load as {algo.__name__} ({err})") from err
+        vecnormalize = None
+        if vecnormalize_path is not None:
+            vecnormalize_path = Path(vecnormalize_path)
+            if not vecnormalize_path.is_file():
+                raise FileNotFoundError(f"VecNormalize statistics not found: {vecnormalize_path}")
+            try:
+                with vecnormalize_path.open("rb") as handle:
+                    vecnormalize = pickle.load(handle)
+            except Exception as err:
+                raise ValueError(f"{vecnormalize_path}: not a readable VecNormalize pickle ({err})") from err
+            if not isinstance(vecnormalize, VecNormalize):
+                raise ValueError(f"{vecnormalize_path}: holds {type(vecnormalize).__name__}, not VecNormalize")
+        return cls(model, vecnormalize)
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        """Raw states float [N, S] -> deterministic actions int64 [N] (one batched forward pass)."""
+        states = np.asarray(states, dtype=np.float32)
+        if states.ndim != 2 or states.shape[1] != self.state_dim:
+            raise ValueError(f"states must have shape [N, {self.state_dim}], got {states.shape}")
+        obs = self.vecnormalize.normalize_obs(states) if self.vecnormalize is not None else states
+        with torch.inference_mode():
+            actions, _ = self.model.policy.predict(obs, deterministic=True)
+        return np.asarray(actions, dtype=np.int64).reshape(len(states))

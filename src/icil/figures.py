@@ -1,0 +1,323 @@
+"""The paper's figures (3 and 6) and markdown tables, built from evaluation outputs only.
+
+Every interval drawn or printed comes from :func:`icil.stats.summarise`, so figures, tables
+and metrics show the same numbers for the same ``n_boot``/``confidence``/``seed``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+import zlib
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+import seaborn as sns  # noqa: E402
+from matplotlib.artist import Artist  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+
+from icil.stats import CONFIDENCE, N_BOOT, SEED, summarise  # noqa: E402
+
+METHOD_LABELS = {
+    "bc": "BC",
+    "bc_irm": "BC-IRM",
+    "rcal": "RCAL",
+    "rcal_irm": "RCAL-IRM",
+    "edm": "EDM",
+    "edm_irm": "EDM-IRM",
+    "valuedice": "ValueDICE",
+    "valuedice_irm": "VDICE-IRM",
+    "icil": "ICIL",
+}
+ENV_LABELS = {"cartpole": "CartPole", "acrobot": "Acrobot", "lunarlander": "LunarLander"}
+
+# Fixed (colour, marker) per method: a base method and its IRM variant share a hue
+# (dark / light), ICIL is red; unknown methods get a stable hash-picked fallback.
+METHOD_STYLES = {
+    "bc": ("#1f78b4", "o"),
+    "bc_irm": ("#74add1", "s"),
+    "rcal": ("#33a02c", "^"),
+    "rcal_irm": ("#8fd175", "v"),
+    "edm": ("#ff7f00", "D"),
+    "edm_irm": ("#fdb863", "d"),
+    "valuedice": ("#6a3d9a", "P"),
+    "valuedice_irm": ("#b294c7", "X"),
+    "icil": ("#e31a1c", "*"),
+}
+_FALLBACK_COLOURS = ("#8c564b", "#7f7f7f", "#bcbd22", "#17becf", "#e377c2", "#000000")
+_FALLBACK_MARKERS = ("h", "p", "<", ">", "8", "H")
+
+XLABEL = "Number of trajectories per training environment"
+YLABEL_TEST = "Scaled return (test environment)"
+DPI = 150
+VALUE = "scaled_return"
+SPLIT_LINESTYLES = {"test": "-", "train": "--"}
+
+
+def method_label(method: str) -> str:
+    """Display name of a method (the raw name when unknown)."""
+    return METHOD_LABELS.get(method, method)
+
+
+def env_label(env: str) -> str:
+    """Display name of an environment (the raw name when unknown)."""
+    return ENV_LABELS.get(env, env)
+
+
+def method_style(method: str) -> tuple[str, str]:
+    """(colour, marker) of a method, identical in every figure."""
+    if method in METHOD_STYLES:
+        return METHOD_STYLES[method]
+    h = zlib.crc32(method.encode())
+    return _FALLBACK_COLOURS[h % len(_FALLBACK_COLOURS)], _FALLBACK_MARKERS[h % len(_FALLBACK_MARKERS)]
+
+
+def _ordered(values: Iterable[str], fixed: Iterable[str]) -> list[str]:
+    """Unique ``values``: those in ``fixed`` in that order, then the rest sorted."""
+    present = set(values)
+    known = [v for v in fixed if v in present]
+    return known + sorted(present - set(known))
+
+
+def _save_png(fig: Figure, path: Path) -> None:
+    """Write ``fig`` as a PNG at ``path`` atomically (temp file in the same folder, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=DPI, bbox_inches="tight")
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; give the figure ordinary file permissions
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def _png_figure(
+    path: str | os.PathLike, ncols: int, figsize: tuple[float, float]
+) -> Iterator[tuple[Figure, list[Axes]]]:
+    """A one-row figure under the seaborn "whitegrid" theme, saved to ``path`` on exit, always closed."""
+    theme = {**sns.axes_style("whitegrid"), **sns.plotting_context("notebook")}
+    with matplotlib.rc_context(theme):
+        fig, axes = plt.subplots(1, ncols, figsize=figsize, squeeze=False, layout="constrained")
+        try:
+            yield fig, list(axes[0])
+            _save_png(fig, Path(path))
+        finally:
+            plt.close(fig)
+
+
+def _reference_lines(ax: Axes) -> None:
+    """Dashed lines at the demonstrator (1) and random (0) levels, labelled in place; call after the data."""
+    for level, text in ((1.0, "demonstrator"), (0.0, "random")):
+        ax.axhline(level, color="0.4", linestyle="--", linewidth=0.9, zorder=1)
+        ax.text(0.01, level, text, transform=ax.get_yaxis_transform(), color="0.4", fontsize="x-small",
+                ha="left", va="bottom")
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(min(lo, -0.08), max(hi, 1.08))
+
+
+def _draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-") -> None:
+    """Mean line with markers and its bootstrap band, one point per ``n_traj``."""
+    s = summary.sort_values("n_traj")
+    colour, marker = method_style(method)
+    label = method_label(method)
+    ax.plot(s["n_traj"], s["mean"], color=colour, marker=marker, linestyle=linestyle, label=label)
+    ax.fill_between(s["n_traj"], s["lo"], s["hi"], color=colour, alpha=0.2, linewidth=0)
+
+
+def _legend_entries(axes: Sequence[Axes]) -> tuple[list[Artist], list[str]]:
+    """Handles and labels across ``axes``, each label once (its first handle), in drawing order."""
+    entries: dict[str, Artist] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    return list(entries.values()), list(entries.keys())
+
+
+def plot_scaled_return_vs_ntraj(
+    df: pd.DataFrame,
+    path: str | os.PathLike,
+    n_boot: int = N_BOOT,
+    confidence: float = CONFIDENCE,
+    seed: int = SEED,
+) -> None:
+    """Figure 3: scaled test return against ``n_traj``, one panel per env, one line per method."""
+    test = df[df["split"] == "test"]
+    if test.empty:
+        raise ValueError("no test-split rows to plot")
+    summary = summarise(test, ["env", "method", "n_traj"], VALUE, n_boot, confidence, seed)
+    envs = _ordered(summary["env"], ENV_LABELS)
+    methods = _ordered(summary["method"], METHOD_LABELS)
+    with _png_figure(path, len(envs), (4.0 * len(envs) + 1.6, 3.8)) as (fig, axes):
+        for ax, env in zip(axes, envs):
+            env_summary = summary[summary["env"] == env]
+            for method in methods:
+                part = env_summary[env_summary["method"] == method]
+                if not part.empty:
+                    _draw_band(ax, part, method)
+            _reference_lines(ax)
+            ax.set_title(env_label(env))
+            ax.set_xticks(sorted(env_summary["n_traj"].unique()))
+        axes[0].set_ylabel(YLABEL_TEST)
+        fig.supxlabel(XLABEL)
+        fig.legend(*_legend_entries(axes), loc="outside right center", frameon=False)
+
+
+def plot_train_vs_test(
+    df: pd.DataFrame,
+    path: str | os.PathLike,
+    env: str,
+    methods: Sequence[str],
+    n_boot: int = N_BOOT,
+    confidence: float = CONFIDENCE,
+    seed: int = SEED,
+) -> None:
+    """Figure 6: scaled return against ``n_traj`` for one env; solid = test, dashed = train.
+
+    Methods absent from ``df`` are skipped.
+    """
+    rows = df[(df["env"] == env) & df["method"].isin(methods)]
+    if rows.empty:
+        raise ValueError(f"no rows for env {env!r} and methods {list(methods)}")
+    summary = summarise(rows, ["method", "split", "n_traj"], VALUE, n_boot, confidence, seed)
+    with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        for method in dict.fromkeys(methods):
+            for split, linestyle in SPLIT_LINESTYLES.items():
+                part = summary[(summary["method"] == method) & (summary["split"] == split)]
+                if not part.empty:
+                    _draw_band(ax, part, method, linestyle)
+        _reference_lines(ax)
+        ax.set_title(f"{env_label(env)}: train vs test environments")
+        ax.set_xticks(sorted(summary["n_traj"].unique()))
+        ax.set_xlabel(XLABEL)
+        ax.set_ylabel("Scaled return")
+        handles, labels = _legend_entries([ax])
+        handles += [Line2D([], [], color="0.3", linestyle=ls) for ls in SPLIT_LINESTYLES.values()]
+        labels += [f"{split} environment" for split in SPLIT_LINESTYLES]
+        fig.legend(handles, labels, loc="outside right center", frameon=False)
+
+
+def _pm(mean: float, std: float) -> str:
+    """``mean ± std`` with two decimals."""
+    return f"{mean:.2f} ± {std:.2f}"
+
+
+def _ci(mean: float, lo: float, hi: float) -> str:
+    """``mean [lo, hi]`` with three decimals, ``n/a`` when nothing was averaged."""
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def _markdown_table(header: Sequence[str], body: Iterable[Sequence[str]]) -> list[str]:
+    """Lines of a GitHub-flavoured markdown table."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return lines
+
+
+TABLE3_HEADER = [
+    "Environment",
+    "Obs.",
+    "Actions",
+    "Demonstrator",
+    "Random (untrained net, ours)",
+    "Random (uniform actions, ours)",
+    "Demonstrator (ours)",
+    "Random (paper)",
+    "Demonstrator (paper)",
+]
+
+
+def table3_markdown(rows: list[dict]) -> str:
+    """Table 3 (environment details): ours next to the paper's random and demonstrator returns."""
+    body = [
+        [
+            f"{env_label(r['env'])} (`{r['gym_id']}`)",
+            str(r["obs_dim"]),
+            str(r["n_actions"]),
+            str(r["expert_algo"]),
+            _pm(r["untrained_net_mean"], r["untrained_net_std"]),
+            _pm(r["uniform_mean"], r["uniform_std"]),
+            _pm(r["expert_mean"], r["expert_std"]),
+            str(r["paper_random"]),
+            str(r["paper_expert"]),
+        ]
+        for r in rows
+    ]
+    return "\n".join(_markdown_table(TABLE3_HEADER, body)) + "\n"
+
+
+def _test_summary(df: pd.DataFrame, value: str, n_boot: int, confidence: float, seed: int) -> pd.DataFrame:
+    """Bootstrap summary of ``value`` on the test split by env, method and n_traj."""
+    return summarise(df[df["split"] == "test"], ["env", "method", "n_traj"], value, n_boot, confidence, seed)
+
+
+def _cell(summary: pd.DataFrame, env: str, method: str, n_traj: int) -> str:
+    """Formatted ``mean [lo, hi]`` of one (env, method, n_traj) cell, ``–`` when absent."""
+    row = summary[(summary["env"] == env) & (summary["method"] == method) & (summary["n_traj"] == n_traj)]
+    return "–" if row.empty else _ci(*row.iloc[0][["mean", "lo", "hi"]])
+
+
+def summary_markdown(
+    df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+) -> str:
+    """One markdown table per env: scaled test return ``mean [lo, hi]`` by method and n_traj.
+
+    A last column gives the test action match at the env's largest n_traj; failed members
+    (excluded from every cell) are listed under the table.
+    """
+    ret = _test_summary(df, VALUE, n_boot, confidence, seed)
+    match = _test_summary(df, "action_match", n_boot, confidence, seed)
+    lines = [
+        "Scaled test return (0 = random, 1 = demonstrator): mean [lo, hi] over repetitions, "
+        f"{confidence:.0%} percentile bootstrap ({n_boot} resamples, seed {seed}); failed members excluded.",
+        "",
+    ]
+    for env in _ordered(ret["env"], ENV_LABELS):
+        env_ret = ret[ret["env"] == env]
+        n_trajs = sorted(env_ret["n_traj"].unique())
+        methods = _ordered(env_ret["method"], METHOD_LABELS)
+        header = ["Method", *(f"n_traj={k}" for k in n_trajs), f"Action match (n_traj={n_trajs[-1]})"]
+        body = [
+            [method_label(m), *(_cell(ret, env, m, k) for k in n_trajs), _cell(match, env, m, n_trajs[-1])]
+            for m in methods
+        ]
+        failed = env_ret[env_ret["n_failed"] > 0]
+        lines += [f"### {env_label(env)}", "", *_markdown_table(header, body), ""]
+        if not failed.empty:
+            notes = [
+                f"{method_label(r.method)} n_traj={r.n_traj}: {r.n_failed} of {r.n + r.n_failed}"
+                for r in failed.itertuples(index=False)
+            ]
+            lines += ["Failed members (excluded): " + "; ".join(notes) + ".", ""]
+    return "\n".join(lines)
+
+
+def summary_metrics(
+    df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+) -> dict:
+    """Nested JSON-able dict ``{env: {method: {"n_traj=<k>": {...}}}}`` for DVC metrics.
+
+    Each leaf holds ``scaled_test_return``, ``ci_low`` and ``ci_high``, ``None`` where every
+    member of the cell failed.
+    """
+    out: dict = {}
+    for r in _test_summary(df, VALUE, n_boot, confidence, seed).itertuples(index=False):
+        leaf = {"scaled_test_return": r.mean, "ci_low": r.lo, "ci_high": r.hi}
+        out.setdefault(str(r.env), {}).setdefault(str(r.method), {})[f"n_traj={int(r.n_traj)}"] = {
+            k: None if math.isnan(v) else float(v) for k, v in leaf.items()
+        }
+    return out

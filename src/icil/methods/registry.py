@@ -1,0 +1,59 @@
+"""The registry mapping a method name in params.yaml to its class and config schema.
+
+An ``<base>_irm`` entry is the base method trained with IRMv1; its params section holds the
+base method's own knobs under ``<base>`` and the IRM knobs under ``irm``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import field, make_dataclass
+from typing import Any
+
+from icil.config import ConfigError, IRMConfig, TrainConfig
+from icil.methods.base import Method, RiskMethod, TaskSpec
+from icil.methods.bc import BC, BCConfig
+
+BASE_METHODS: dict[str, tuple[type[Method], type]] = {
+    "bc": (BC, BCConfig),
+}
+IRM_SUFFIX = "_irm"
+
+
+def _irm_schema(base: str, base_schema: type) -> type:
+    return make_dataclass(
+        f"{base_schema.__name__}IRM",
+        [(base, base_schema, field(default_factory=base_schema)),
+         ("irm", IRMConfig, field(default_factory=IRMConfig))],
+    )
+
+
+IRM_SCHEMAS: dict[str, type] = {
+    f"{name}{IRM_SUFFIX}": _irm_schema(name, schema)
+    for name, (cls, schema) in BASE_METHODS.items() if issubclass(cls, RiskMethod)
+}
+
+
+def registered_methods() -> list[str]:
+    """Every method name the registry can build."""
+    return [*BASE_METHODS, *IRM_SCHEMAS]
+
+
+def method_schema(name: str, key: str) -> type:
+    """The config dataclass of method ``name``; ``key`` names it in error messages."""
+    if name in BASE_METHODS:
+        return BASE_METHODS[name][1]
+    if name in IRM_SCHEMAS:
+        return IRM_SCHEMAS[name]
+    raise ConfigError(f"params.yaml key '{key}': unknown method {name!r} (registered: {registered_methods()})")
+
+
+def build_method(name: str, config: Any, task: TaskSpec, train: TrainConfig, seeds: list[int]) -> Method:
+    """An untrained method with one member per seed."""
+    if name in BASE_METHODS:
+        cls, _ = BASE_METHODS[name]
+        return cls(task, train, config, seeds)
+    if name in IRM_SCHEMAS:
+        base = name[: -len(IRM_SUFFIX)]
+        cls, _ = BASE_METHODS[base]
+        return cls(task, train, getattr(config, base), seeds, irm=config.irm)
+    raise ConfigError(f"params.yaml key 'methods.{name}': unknown method {name!r}")

@@ -1,0 +1,84 @@
+"""What every stage script shares: argument parsing, params, threads, atomic outputs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from icil.config import ConfigError, Params, load_params
+
+
+def parse_args(description: str, *flags: str, argv: list[str] | None = None) -> argparse.Namespace:
+    """``flags`` are required ``--name value`` options; ``--params`` defaults to params.yaml."""
+    parser = argparse.ArgumentParser(description=description)
+    for flag in flags:
+        parser.add_argument(f"--{flag}", required=True)
+    parser.add_argument("--params", default="params.yaml", help="the params file (default: params.yaml)")
+    return parser.parse_args(argv)
+
+
+def setup(params_path: str) -> Params:
+    """Validate the params file and apply the runtime settings; exit with the key on a bad value."""
+    try:
+        params = load_params(params_path)
+    except ConfigError as err:
+        raise SystemExit(f"error: {err}") from None
+    torch.set_num_threads(params.runtime.torch_threads)
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    return params
+
+
+def repo_root() -> Path:
+    """The repository root (DVC's DVC_ROOT while a stage runs, else the current folder)."""
+    return Path(os.environ.get("DVC_ROOT", ".")).resolve()
+
+
+@contextmanager
+def atomic_dir(out: Path) -> Iterator[Path]:
+    """Yield a temp folder beside ``out``; on success it replaces ``out`` in one rename."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
+    try:
+        yield tmp
+        if out.exists():
+            shutil.rmtree(out) if out.is_dir() else out.unlink()
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, data: Any) -> None:
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: Path, what: str) -> Any:
+    """Read a JSON output of an earlier stage; a missing or corrupt file names itself."""
+    if not path.exists():
+        raise SystemExit(f"error: {what} not found: {path} (run the stage that makes it)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"error: {what} {path} is not valid JSON: {err}") from None

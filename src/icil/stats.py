@@ -1,0 +1,59 @@
+"""Percentile-bootstrap intervals of the mean and grouped summaries of evaluation outputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+N_BOOT = 10_000
+CONFIDENCE = 0.95
+SEED = 0
+SUMMARY_COLUMNS = ["mean", "lo", "hi", "n", "n_failed"]
+
+
+def bootstrap_ci(
+    values: np.ndarray, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+) -> tuple[float, float, float]:
+    """Return (mean, lo, hi): the sample mean and its percentile-bootstrap interval.
+
+    Deterministic for a seed. One value gives the degenerate interval (v, v, v);
+    no values give (nan, nan, nan).
+    """
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    x = np.asarray(values, dtype=float).ravel()
+    if x.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    mean = float(x.mean())
+    if x.size == 1:
+        return mean, mean, mean
+    rng = np.random.default_rng(seed)
+    boot_means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    tail = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(boot_means, [tail, 1.0 - tail])
+    return mean, float(lo), float(hi)
+
+
+def summarise(
+    df: pd.DataFrame,
+    by: list[str],
+    value: str,
+    n_boot: int = N_BOOT,
+    confidence: float = CONFIDENCE,
+    seed: int = SEED,
+) -> pd.DataFrame:
+    """Bootstrap the mean of ``value`` within each ``by`` group, leaving failed members out.
+
+    Returns columns ``by + [mean, lo, hi, n, n_failed]``, sorted by ``by``; ``n`` counts the
+    members averaged and ``n_failed`` those excluded. Every group is resampled with the same
+    seed, so a group's interval does not depend on which other groups are present.
+    """
+    rows = []
+    for key, group in df.groupby(by, sort=True, dropna=False):
+        failed = group["failed"].astype(bool).to_numpy()
+        mean, lo, hi = bootstrap_ci(group.loc[~failed, value].to_numpy(), n_boot, confidence, seed)
+        keys = key if isinstance(key, tuple) else (key,)
+        rows.append((*keys, mean, lo, hi, int((~failed).sum()), int(failed.sum())))
+    return pd.DataFrame(rows, columns=[*by, *SUMMARY_COLUMNS])

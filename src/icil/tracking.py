@@ -1,0 +1,157 @@
+"""MLflow as an observer: parameters, metrics, curves and artifacts of every stage.
+
+One MLflow experiment per stage family (``icil/train``, ...), one parent run per DVC stage
+instance, one child run per member. Nothing in the pipeline reads MLflow back. The default
+store is ``sqlite:///<repository root>/mlflow.db``; ``MLFLOW_TRACKING_URI`` overrides it.
+:class:`NullTracker` is the no-op used when tracking is off or in library use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+
+class Tracker(Protocol):
+    def log_params(self, params: Mapping[str, Any]) -> None: ...
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None: ...
+    def log_artifact(self, path: Path) -> None: ...
+    def log_children(self, children: list["ChildRun"]) -> None: ...
+
+
+class ChildRun:
+    """One member's record: tags, params, final metrics and curves (metric -> (steps, values))."""
+
+    def __init__(self, name: str, tags: Mapping[str, str], params: Mapping[str, Any],
+                 metrics: Mapping[str, float], curves: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None):
+        self.name = name
+        self.tags = dict(tags)
+        self.params = dict(params)
+        self.metrics = dict(metrics)
+        self.curves = dict(curves or {})
+
+
+class NullTracker:
+    """Tracks nothing."""
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        pass
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        pass
+
+    def log_artifact(self, path: Path) -> None:
+        pass
+
+    def log_children(self, children: list[ChildRun]) -> None:
+        pass
+
+
+def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts / dataclasses -> {"a.b.c": value}."""
+    if dataclasses.is_dataclass(tree) and not isinstance(tree, type):
+        tree = dataclasses.asdict(tree)
+    if isinstance(tree, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in tree.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: tree}
+
+
+def git_commit(root: Path) -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def default_tracking_uri(root: Path) -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(root / 'mlflow.db').resolve()}"
+
+
+class MlflowTracker:
+    """Logs into one active parent run; children are created with ``mlflow.parentRunId``."""
+
+    def __init__(self, client: Any, run_id: str, experiment_id: str, base_tags: Mapping[str, str]):
+        self.client = client
+        self.run_id = run_id
+        self.experiment_id = experiment_id
+        self.base_tags = dict(base_tags)
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        items = [Param(k, str(v)[:6000]) for k, v in params.items()]
+        for i in range(0, len(items), 100):
+            self.client.log_batch(self.run_id, params=items[i:i + 100])
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        self._log_metrics(self.run_id, metrics, step)
+
+    def _log_metrics(self, run_id: str, metrics: Mapping[str, float], step: int | None) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(k, float(v), now, step or 0) for k, v in metrics.items() if np.isfinite(v)]
+        for i in range(0, len(items), 1000):
+            self.client.log_batch(run_id, metrics=items[i:i + 1000])
+
+    def log_artifact(self, path: Path) -> None:
+        self.client.log_artifact(self.run_id, str(path))
+
+    def log_children(self, children: list[ChildRun]) -> None:
+        from mlflow.entities import Metric, Param, RunTag
+
+        for child in children:
+            tags = {**self.base_tags, **child.tags, "mlflow.parentRunId": self.run_id,
+                    "mlflow.runName": child.name}
+            run = self.client.create_run(self.experiment_id, tags=tags)
+            rid = run.info.run_id
+            now = int(time.time() * 1000)
+            metrics = [Metric(k, float(v), now, 0) for k, v in child.metrics.items() if np.isfinite(v)]
+            for name, (steps, values) in child.curves.items():
+                metrics += [Metric(name, float(v), now, int(s)) for s, v in zip(steps, values) if np.isfinite(v)]
+            params = [Param(k, str(v)) for k, v in child.params.items()]
+            for i in range(0, max(len(metrics), 1), 1000):
+                self.client.log_batch(rid, metrics=metrics[i:i + 1000], params=params if i == 0 else [],
+                                      tags=[RunTag(k, str(v)) for k, v in tags.items()] if i == 0 else [])
+            status = "FAILED" if child.tags.get("failed") == "true" else "FINISHED"
+            self.client.set_terminated(rid, status=status)
+
+
+@contextmanager
+def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mapping[str, str],
+              prefix: str = "icil") -> Iterator[Tracker]:
+    """A parent run for one stage instance (or a :class:`NullTracker` when disabled)."""
+    if not enabled:
+        yield NullTracker()
+        return
+    from mlflow.tracking import MlflowClient
+
+    uri = default_tracking_uri(root)
+    client = MlflowClient(tracking_uri=uri)
+    name = f"{prefix}/{family}"
+    exp = client.get_experiment_by_name(name)
+    experiment_id = exp.experiment_id if exp else client.create_experiment(name)
+    base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
+            "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"), **tags}
+    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": run_name})
+    tracker = MlflowTracker(client, run.info.run_id, experiment_id, base)
+    try:
+        yield tracker
+    except BaseException:
+        client.set_terminated(run.info.run_id, status="FAILED")
+        raise
+    client.set_terminated(run.info.run_id, status="FINISHED")

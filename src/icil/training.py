@@ -1,0 +1,283 @@
+"""The member-batched training engine.
+
+All members of a grid slice (N_traj x repetitions) train as one batched model: each member has
+its own seed, initialisation, demonstrations and minibatch indices, and the loss that is
+back-propagated is the sum of the members' own losses, so member m's gradient is exactly its own.
+Members can be split over worker processes; a member's result does not depend on the split.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from icil.config import TrainConfig
+from icil.data import demos as demo_io
+from icil.methods.base import Batch, Method, TaskSpec
+from icil.methods.registry import build_method
+from icil.seeding import derive_seed
+
+INDEX_CHUNK = 256
+"""Iterations of minibatch indices drawn at once per member."""
+
+
+@dataclass(frozen=True)
+class Member:
+    """One independently trained model of a grid slice."""
+
+    n_traj: int
+    repetition: int
+    seed: int
+
+
+class NonFiniteLossError(RuntimeError):
+    """A member's loss became NaN or infinite."""
+
+
+@dataclass(frozen=True)
+class MemberData:
+    """The members' demonstrations, padded to a common length per environment.
+
+    obs, next_obs: float32 [M, E, Nmax, D]; actions: int64 [M, E, Nmax]; counts: int64 [M, E]
+    (member m's environment e holds ``counts[m, e]`` valid transitions).
+    """
+
+    obs: torch.Tensor
+    next_obs: torch.Tensor
+    actions: torch.Tensor
+    counts: torch.Tensor
+
+    @classmethod
+    def from_demos(cls, demos: demo_io.Demonstrations, members: list[Member], pool_stride: int) -> "MemberData":
+        """Repetition r with n_traj n takes ranks [r*stride, r*stride + n) of every training environment."""
+        n_envs = demos.n_envs
+        picks = [[demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
+                  for e in range(n_envs)] for m in members]
+        n_max = max(len(p) for row in picks for p in row)
+        shape = (len(members), n_envs, n_max)
+        obs = np.zeros((*shape, demos.obs_dim), np.float32)
+        next_obs = np.zeros_like(obs)
+        actions = np.zeros(shape, np.int64)
+        counts = np.zeros(shape[:2], np.int64)
+        for i, row in enumerate(picks):
+            for e, idx in enumerate(row):
+                n = len(idx)
+                obs[i, e, :n] = demos.observations[idx]
+                next_obs[i, e, :n] = demos.next_observations[idx]
+                actions[i, e, :n] = demos.actions[idx]
+                counts[i, e] = n
+        return cls(torch.from_numpy(obs), torch.from_numpy(next_obs), torch.from_numpy(actions),
+                   torch.from_numpy(counts))
+
+
+class MinibatchSampler:
+    """Uniform minibatch indices per member and environment, from each member's own generator."""
+
+    def __init__(self, data: MemberData, members: list[Member], per_env: int):
+        self.data = data
+        self.per_env = per_env
+        self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
+        m, e, n_max, d = data.obs.shape
+        self.flat_obs = data.obs.reshape(m * e * n_max, d)
+        self.flat_next = data.next_obs.reshape(m * e * n_max, d)
+        self.flat_act = data.actions.reshape(-1)
+        self.offsets = (torch.arange(m * e) * n_max).reshape(1, m, e, 1)
+        self._chunk: torch.Tensor | None = None
+        self._pos = INDEX_CHUNK
+
+    def _refill(self) -> None:
+        m, e = self.data.counts.shape
+        draws = torch.stack([torch.rand(INDEX_CHUNK, e, self.per_env, generator=g) for g in self.generators], 1)
+        local = (draws * self.data.counts.reshape(1, m, e, 1)).long()
+        self._chunk = local + self.offsets
+        self._pos = 0
+
+    def sample(self) -> Batch:
+        if self._pos == INDEX_CHUNK:
+            self._refill()
+        flat = self._chunk[self._pos]  # [M, E, b]
+        self._pos += 1
+        m, e, b = flat.shape
+        index = flat.reshape(-1)
+        d = self.flat_obs.shape[1]
+        return Batch(self.flat_obs.index_select(0, index).reshape(m, e, b, d),
+                     self.flat_act.index_select(0, index).reshape(m, e, b),
+                     self.flat_next.index_select(0, index).reshape(m, e, b, d))
+
+
+@dataclass
+class TrainResult:
+    """The trained members and their curves.
+
+    history: metric -> float64 [n_points, M], means over each ``log_every`` window;
+    iterations: int64 [n_points] (the last iteration of each window); failed: bool [M];
+    failed_at: int64 [M] (first non-finite iteration, -1 if none).
+    """
+
+    state_dict: dict[str, torch.Tensor]
+    history: dict[str, np.ndarray]
+    iterations: np.ndarray
+    failed: np.ndarray
+    failed_at: np.ndarray
+    wall_seconds: float
+    members: list[Member] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """Everything a (possibly remote) worker needs to train a group of members."""
+
+    method: str
+    method_config: Any
+    task: TaskSpec
+    train: TrainConfig
+    demos_path: Path
+    members: list[Member]
+    pool_stride: int
+    env_name: str
+    progress: bool = True
+    torch_threads: int = 1
+
+
+def train_members(job: TrainJob, position: int = 0) -> TrainResult:
+    """Train ``job.members`` as one batched model."""
+    torch.set_num_threads(job.torch_threads)
+    start = time.perf_counter()
+    demos = demo_io.load(job.demos_path)
+    data = MemberData.from_demos(demos, job.members, job.pool_stride)
+    method = build_method(job.method, job.method_config, job.task, job.train, [m.seed for m in job.members])
+    sampler = MinibatchSampler(data, job.members, job.train.batch_size // job.task.n_envs)
+    n = len(job.members)
+    failed_at = np.full(n, -1, np.int64)
+    sums: dict[str, torch.Tensor] = {}
+    history: dict[str, list[np.ndarray]] = {}
+    logged: list[int] = []
+    bar = tqdm(range(job.train.iterations), desc=f"train {job.env_name}/{job.method} [{n} members]",
+               disable=not job.progress, position=position, mininterval=2.0)
+    for it in bar:
+        metrics = method.train_step(sampler.sample(), it)
+        bad = ~torch.isfinite(metrics["loss"])
+        if bool(bad.any()):
+            _handle_nonfinite(job, bad.numpy(), failed_at, it)
+        for k, v in metrics.items():
+            sums[k] = sums[k] + v if k in sums else v.clone()
+        if (it + 1) % job.train.log_every == 0 or it + 1 == job.train.iterations:
+            window = (it % job.train.log_every) + 1
+            for k, v in sums.items():
+                history.setdefault(k, []).append((v / window).double().numpy())
+            logged.append(it + 1)
+            sums = {}
+            ok = failed_at < 0
+            if ok.any():
+                bar.set_postfix(loss=f"{history['loss'][-1][ok].mean():.4f}")
+    bar.close()
+    return TrainResult(
+        state_dict={k: v.detach().clone() for k, v in method.state_dict().items()},
+        history={k: np.stack(v) for k, v in history.items()},
+        iterations=np.asarray(logged, np.int64),
+        failed=failed_at >= 0,
+        failed_at=failed_at,
+        wall_seconds=time.perf_counter() - start,
+        members=list(job.members),
+    )
+
+
+def _handle_nonfinite(job: TrainJob, bad: np.ndarray, failed_at: np.ndarray, iteration: int) -> None:
+    new = bad & (failed_at < 0)
+    if job.train.on_nonfinite == "error":
+        i = int(np.flatnonzero(bad)[0])
+        m = job.members[i]
+        raise NonFiniteLossError(
+            f"method {job.method!r} on {job.env_name}: member n_traj={m.n_traj}, repetition={m.repetition} "
+            f"has a non-finite loss at iteration {iteration} (set train.on_nonfinite: mark_failed to continue)")
+    failed_at[new] = iteration
+
+
+def split_members(members: list[Member], workers: int) -> list[list[Member]]:
+    """Contiguous, near-equal groups of members, one per worker (fewer if there are few members)."""
+    workers = max(1, min(workers, len(members)))
+    return [list(g) for g in np.array_split(np.array(members, dtype=object), workers) if len(g)]
+
+
+def merge_results(parts: list[TrainResult]) -> TrainResult:
+    """Concatenate results of member groups along the member axis, in order."""
+    if len(parts) == 1:
+        return parts[0]
+    return TrainResult(
+        state_dict={k: torch.cat([p.state_dict[k] for p in parts]) for k in parts[0].state_dict},
+        history={k: np.concatenate([p.history[k] for p in parts], axis=1) for k in parts[0].history},
+        iterations=parts[0].iterations,
+        failed=np.concatenate([p.failed for p in parts]),
+        failed_at=np.concatenate([p.failed_at for p in parts]),
+        wall_seconds=max(p.wall_seconds for p in parts),
+        members=[m for p in parts for m in p.members],
+    )
+
+
+def train_parallel(job: TrainJob, workers: int) -> TrainResult:
+    """Train ``job`` with its members split over ``workers`` processes (1: in this process)."""
+    groups = split_members(job.members, workers)
+    if len(groups) == 1:
+        return train_members(job)
+    jobs = [TrainJob(**{**job.__dict__, "members": g}) for g in groups]
+    with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
+        parts = list(pool.map(train_members, jobs, range(len(jobs))))
+    return merge_results(parts)
+
+
+def load_method(name: str, config: Any, task: TaskSpec, train: TrainConfig, members: list[Member],
+                state_dict: dict[str, torch.Tensor]) -> Method:
+    """Rebuild a trained method from its saved weights."""
+    method = build_method(name, config, task, train, [m.seed for m in members])
+    method.load_state_dict(state_dict)
+    return method.eval()
+
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A trained (task, method) slice as saved by the train stage."""
+
+    method: str
+    env: str
+    task: TaskSpec
+    members: list[Member]
+    failed: np.ndarray
+    state_dict: dict[str, torch.Tensor]
+
+
+def save_checkpoint(path: Path, method: str, env: str, task: TaskSpec, result: TrainResult) -> None:
+    """Write the checkpoint to ``path`` (callers write into a temp folder renamed as a whole)."""
+    torch.save({"format_version": CHECKPOINT_VERSION, "method": method, "env": env, "task": task.__dict__,
+                "members": [m.__dict__ for m in result.members], "failed": result.failed.tolist(),
+                "state_dict": result.state_dict}, path)
+
+
+def load_checkpoint(path: Path) -> Checkpoint:
+    """Read a checkpoint; a missing, corrupt or foreign file raises ValueError naming it."""
+    if not path.exists():
+        raise FileNotFoundError(f"trained model not found: {path} (run the train stage)")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for corrupt archives
+        raise ValueError(f"cannot read trained model {path}: {err}") from None
+    if not isinstance(raw, dict) or raw.get("format_version") != CHECKPOINT_VERSION:
+        raise ValueError(f"trained model {path} is not a version-{CHECKPOINT_VERSION} icil checkpoint")
+    return Checkpoint(raw["method"], raw["env"], TaskSpec(**raw["task"]), [Member(**m) for m in raw["members"]],
+                      np.asarray(raw["failed"], bool), raw["state_dict"])
+
+
+def select_state(state_dict: dict[str, torch.Tensor], index: list[int]) -> dict[str, torch.Tensor]:
+    """The weights of members ``index`` (every tensor carries the member axis first)."""
+    idx = torch.as_tensor(index, dtype=torch.long)
+    return {k: v.index_select(0, idx).clone() for k, v in state_dict.items()}

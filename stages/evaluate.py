@@ -1,0 +1,115 @@
+"""Stage `evaluate`: every member of one (task, method) in its test environment and in training env 0."""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from icil.envs import spurious
+from icil.evaluation import EvalEnv, EvalJob, run_eval_job, scaled_return
+from icil.experts import MODEL_FILE, VECNORMALIZE_FILE
+from icil.seeding import derive_seed, episode_seeds, test_env_seed
+from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setup
+from icil.tracking import ChildRun, stage_run
+from icil.training import load_checkpoint, select_state
+
+
+def main() -> None:
+    args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
+                      "demos", "out")
+    params = setup(args.params)
+    gym_id = params.env(args.env).gym_id
+    spec = params.spurious
+    try:
+        ckpt = load_checkpoint(Path(args.model) / "model.pt")
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
+    if ckpt.method != args.method or ckpt.env != args.env:
+        raise SystemExit(f"error: {args.model} holds {ckpt.env}/{ckpt.method}, not {args.env}/{args.method}")
+    experts = Path(args.experts)
+    table3 = read_json(experts / "table3.json", "Table 3 measurements")
+    random_ret = table3[params.experts.random_baseline]["mean"]
+    expert_ret = table3["expert"]["mean"]
+    vecnorm = experts / VECNORMALIZE_FILE
+    root = params.grid.seed
+    splits = {"test": params.evaluate.test_episodes, "train": params.evaluate.train_episodes}
+    ok = [i for i, failed in enumerate(ckpt.failed) if not failed]
+    jobs, keys = [], []
+    for split, episodes in splits.items():
+        if episodes == 0:
+            continue
+        per_chunk = max(1, params.evaluate.chunk_slots // episodes)
+        for start in range(0, len(ok), per_chunk):
+            chunk = ok[start:start + per_chunk]
+            members = [ckpt.members[i] for i in chunk]
+            if split == "test":
+                envs = [EvalEnv(spurious.test_matrix(spec, test_env_seed(root, args.env, m.repetition)),
+                                spurious.env_index_value(spec, None)) for m in members]
+            else:
+                envs = [EvalEnv(spurious.train_matrix(spec, 0), spurious.env_index_value(spec, 0)) for _ in members]
+            seeds = [episode_seeds(root, args.env, "eval", split, m.repetition, count=episodes) for m in members]
+            jobs.append(EvalJob(args.method, params.method(args.method), ckpt.task, params.train, members,
+                                select_state(ckpt.state_dict, chunk), gym_id, envs, seeds, spec,
+                                str(experts / MODEL_FILE), str(vecnorm) if vecnorm.exists() else None,
+                                derive_seed(root, args.env, "eval-state-noise", split, start),
+                                params.runtime.torch_threads, params.runtime.progress))
+            keys.append((split, chunk))
+    workers = min(params.runtime.workers, len(jobs))
+    if workers > 1:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            results = list(pool.map(run_eval_job, jobs))
+    else:
+        results = [run_eval_job(j) for j in jobs]
+
+    rows = []
+    for (split, chunk), res in zip(keys, results):
+        for j, i in enumerate(chunk):
+            m = ckpt.members[i]
+            rows.append({"env": args.env, "method": args.method, "n_traj": m.n_traj, "repetition": m.repetition,
+                         "seed": m.seed, "split": split, "n_noise": spec.n_noise,
+                         "mean_return": res.mean_return[j], "std_return": res.std_return[j],
+                         "scaled_return": float(scaled_return(res.mean_return[j], random_ret, expert_ret)),
+                         "action_match": res.action_match[j], "mean_length": res.mean_length[j],
+                         "n_episodes": splits[split], "failed": False})
+    for i in np.flatnonzero(ckpt.failed):
+        m = ckpt.members[i]
+        for split, episodes in splits.items():
+            if episodes:
+                rows.append({"env": args.env, "method": args.method, "n_traj": m.n_traj,
+                             "repetition": m.repetition, "seed": m.seed, "split": split, "n_noise": spec.n_noise,
+                             "mean_return": np.nan, "std_return": np.nan, "scaled_return": np.nan,
+                             "action_match": np.nan, "mean_length": np.nan, "n_episodes": 0, "failed": True})
+    table = pd.DataFrame(rows).sort_values(["split", "n_traj", "repetition"]).reset_index(drop=True)
+    out = Path(args.out)
+    atomic_write_text(out, table.to_csv(index=False))
+
+    tags = {"env": args.env, "method": args.method}
+    with stage_run(params.tracking.enabled, repo_root(), "evaluate", f"evaluate@{args.env}-{args.method}", tags,
+                   params.tracking.experiment_prefix) as tracker:
+        tracker.log_params({"test_episodes": splits["test"], "train_episodes": splits["train"],
+                            "random_baseline": params.experts.random_baseline, "random_return": random_ret,
+                            "expert_return": expert_ret, "spurious": json.dumps(spec.__dict__)})
+        summary = table[~table.failed].groupby(["split", "n_traj"]).scaled_return.mean()
+        tracker.log_metrics({f"scaled_{s}_n{n}": v for (s, n), v in summary.items()})
+        children = []
+        for (n_traj, rep, seed), grp in table.groupby(["n_traj", "repetition", "seed"]):
+            metrics = {f"{r.split}_{k}": getattr(r, k) for r in grp.itertuples()
+                       for k in ("mean_return", "scaled_return", "action_match")}
+            children.append(ChildRun(f"{args.env}-{args.method}-n{n_traj}-r{rep}",
+                                     {**tags, "n_traj": str(n_traj), "repetition": str(rep), "seed": str(seed),
+                                      "failed": str(bool(grp.failed.any())).lower()},
+                                     {"n_traj": n_traj, "repetition": rep, "seed": seed}, metrics))
+        tracker.log_children(children)
+        tracker.log_artifact(out)
+    test = table[(table.split == "test") & ~table.failed]
+    print(f"evaluate {args.env}/{args.method}: scaled test return by n_traj "
+          + ", ".join(f"{n}: {v:.3f}" for n, v in test.groupby("n_traj").scaled_return.mean().items()))
+
+
+if __name__ == "__main__":
+    main()

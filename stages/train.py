@@ -1,0 +1,64 @@
+"""Stage `train`: every member (N_traj x repetition) of one (task, method) as one batched model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from icil.data import demos as demo_io
+from icil.envs.registry import task_info
+from icil.methods.base import TaskSpec
+from icil.seeding import member_seed
+from icil.stage import atomic_dir, parse_args, repo_root, setup
+from icil.tracking import ChildRun, flatten, stage_run
+from icil.training import Member, TrainJob, save_checkpoint, train_parallel
+
+
+def main() -> None:
+    args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "out")
+    params = setup(args.params)
+    method_cfg = params.method(args.method)
+    demos_path = Path(args.demos)
+    try:
+        demos = demo_io.load(demos_path)
+    except demo_io.DemoFormatError as err:
+        raise SystemExit(f"error: {err}") from None
+    task = TaskSpec(demos.obs_dim, task_info(demos.meta["gym_id"]).n_actions, demos.n_envs)
+    grid = params.grid
+    members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
+               for r in range(grid.repetitions)]
+    job = TrainJob(args.method, method_cfg, task, params.train, demos_path, members, max(grid.n_traj),
+                   args.env, params.runtime.progress, params.runtime.torch_threads)
+    tags = {"env": args.env, "method": args.method}
+    with stage_run(params.tracking.enabled, repo_root(), "train", f"train@{args.env}-{args.method}", tags,
+                   params.tracking.experiment_prefix) as tracker:
+        tracker.log_params(flatten({"train": params.train, "method": method_cfg, "n_members": len(members)}))
+        result = train_parallel(job, params.runtime.workers)
+        table = pd.DataFrame({
+            "env": args.env, "method": args.method,
+            "n_traj": [m.n_traj for m in members], "repetition": [m.repetition for m in members],
+            "seed": [m.seed for m in members], "failed": result.failed, "failed_at": result.failed_at,
+            **{f"final_{k}": v[-1] for k, v in result.history.items()},
+        })
+        with atomic_dir(Path(args.out)) as tmp:
+            save_checkpoint(tmp / "model.pt", args.method, args.env, task, result)
+            np.savez(tmp / "history.npz", iterations=result.iterations, **result.history)
+            table.to_csv(tmp / "members.csv", index=False)
+        tracker.log_metrics({"wall_seconds": result.wall_seconds, "failed_members": int(result.failed.sum()),
+                             "final_loss_mean": float(np.nanmean(result.history["loss"][-1]))})
+        tracker.log_children([
+            ChildRun(f"{args.env}-{args.method}-n{m.n_traj}-r{m.repetition}",
+                     {**tags, "n_traj": str(m.n_traj), "repetition": str(m.repetition), "seed": str(m.seed),
+                      "failed": str(bool(result.failed[i])).lower()},
+                     {"n_traj": m.n_traj, "repetition": m.repetition, "seed": m.seed},
+                     {f"final_{k}": float(v[-1, i]) for k, v in result.history.items()},
+                     {k: (result.iterations, v[:, i]) for k, v in result.history.items()})
+            for i, m in enumerate(members)])
+    print(f"train {args.env}/{args.method}: {len(members)} members in {result.wall_seconds:.1f} s, "
+          f"{int(result.failed.sum())} failed")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,27 @@
+# Overrides merged onto params.yaml for the end-to-end tests: every stage, tiny budgets.
+grid:
+  envs: [acrobot, cartpole]
+  methods: [bc, bc_irm]
+  n_traj: [1, 2]
+  repetitions: 2
+experts:
+  table3_episodes: 20
+  untrained_nets: 4
+  agents:
+    acrobot: {max_timesteps: 4096, eval_every: 4096, eval_episodes: 2, n_envs: 4, hyperparams: {n_steps: 256, n_epochs: 1}}
+    cartpole: {max_timesteps: 600, eval_every: 600, eval_episodes: 2, hyperparams: {learning_starts: 100, train_freq: 64, gradient_steps: 8}}
+demos:
+  trajectories_per_env: 4
+train:
+  iterations: 200
+  log_every: 50
+methods:
+  bc_irm: {irm: {anneal_iters: 50}}
+evaluate:
+  test_episodes: 6
+  train_episodes: 4
+report:
+  n_boot: 100
+runtime:
+  workers: 1
+  progress: false
