@@ -10,6 +10,8 @@ stages:
       - stages/experts.py
       - src/icil/experts.py
       - src/icil/table3.py
+      - src/icil/envs
+      - src/icil/nn/batched.py
     params:
       - envs.${item.env}
       - experts.table3_episodes

@@ -6,48 +6,55 @@ import shutil
 from pathlib import Path
 
 from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, train_expert
+from icil.config import Params
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
 from icil.table3 import table3_row
-from icil.tracking import flatten, stage_run
+from icil.tracking import Tracker, flatten, stage_run
 
 
 def main() -> None:
     args = parse_args("Train or load the expert of one task and measure Table 3.", "env", "out")
     params = setup(args.params)
     gym_id = params.env(args.env).gym_id
-    agent = params.experts.agents[args.env]
     out = Path(args.out)
     with stage_run(params.tracking.enabled, repo_root(), "experts", f"experts@{args.env}",
-                   {"env": args.env}, params.tracking.experiment_prefix) as tracker, atomic_dir(out) as tmp:
-        tracker.log_params(flatten({"env": gym_id, "agent": agent, "table3_episodes": params.experts.table3_episodes}))
-        if agent.pretrained:
-            shutil.copyfile(agent.pretrained, tmp / MODEL_FILE)
-            if agent.pretrained_vecnormalize:
-                shutil.copyfile(agent.pretrained_vecnormalize, tmp / VECNORMALIZE_FILE)
-            training = {"pretrained": agent.pretrained}
-        else:
-            result = train_expert(gym_id, agent.algo, agent.hyperparams, agent.max_timesteps, agent.target_return,
-                                  agent.eval_every, agent.eval_episodes, params.experts.seed, agent.n_envs,
-                                  agent.normalize_obs, tmp, progress=params.runtime.progress)
-            training = {"timesteps": result.timesteps, "kept_timesteps": result.kept_timesteps,
-                        "reached_target": result.reached_target, "best_eval_mean": result.best_eval_mean,
-                        "wall_seconds": result.wall_seconds,
-                        "eval_history": [list(map(float, h)) for h in result.eval_history]}
-            for steps, mean, _ in result.eval_history:
-                tracker.log_metrics({"eval_mean_return": mean}, step=int(steps))
-        vecnorm = tmp / VECNORMALIZE_FILE
-        expert = ExpertPolicy.load(tmp / MODEL_FILE, vecnorm if vecnorm.exists() else None)
-        row = table3_row(gym_id, lambda s, active: expert.act(s), params.experts.table3_episodes,
-                         params.experts.untrained_nets, params.train.hidden, params.train.activation,
-                         params.experts.seed)
-        table3 = {"env": args.env, "gym_id": gym_id, "algo": agent.algo, "training": training,
-                  "paper_random": agent.paper_random, "paper_expert": agent.paper_expert, **row}
-        write_json(tmp / "table3.json", table3)
-        tracker.log_metrics({f"{who}_{k}": v for who in ("expert", "untrained_network", "uniform")
-                             for k, v in row[who].items()})
-        print(f"{args.env}: expert {row['expert']['mean']:.2f} ± {row['expert']['std']:.2f}, "
-              f"untrained net {row['untrained_network']['mean']:.2f}, uniform {row['uniform']['mean']:.2f}")
-    tracker.log_artifact(out / "table3.json")
+                   {"env": args.env}, params.tracking.experiment_prefix) as tracker:
+        with atomic_dir(out) as tmp:
+            measure(args.env, gym_id, params, tmp, tracker)
+        tracker.log_artifact(out / "table3.json")
+
+
+def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) -> None:
+    """Train or copy the expert into ``tmp`` and write its Table 3 row there."""
+    agent = params.experts.agents[env]
+    tracker.log_params(flatten({"env": gym_id, "agent": agent, "table3_episodes": params.experts.table3_episodes}))
+    if agent.pretrained:
+        shutil.copyfile(agent.pretrained, tmp / MODEL_FILE)
+        if agent.pretrained_vecnormalize:
+            shutil.copyfile(agent.pretrained_vecnormalize, tmp / VECNORMALIZE_FILE)
+        training = {"pretrained": agent.pretrained}
+    else:
+        result = train_expert(gym_id, agent.algo, agent.hyperparams, agent.max_timesteps, agent.target_return,
+                              agent.eval_every, agent.eval_episodes, params.experts.seed, agent.n_envs,
+                              agent.normalize_obs, tmp, progress=params.runtime.progress)
+        training = {"timesteps": result.timesteps, "kept_timesteps": result.kept_timesteps,
+                    "reached_target": result.reached_target, "best_eval_mean": result.best_eval_mean,
+                    "wall_seconds": result.wall_seconds,
+                    "eval_history": [list(map(float, h)) for h in result.eval_history]}
+        for steps, mean, _ in result.eval_history:
+            tracker.log_metrics({"eval_mean_return": mean}, step=int(steps))
+    vecnorm = tmp / VECNORMALIZE_FILE
+    expert = ExpertPolicy.load(tmp / MODEL_FILE, vecnorm if vecnorm.exists() else None)
+    row = table3_row(gym_id, lambda s, active: expert.act(s), params.experts.table3_episodes,
+                     params.experts.untrained_nets, params.train.hidden, params.train.activation,
+                     params.experts.seed)
+    table3 = {"env": env, "gym_id": gym_id, "algo": agent.algo, "training": training,
+              "paper_random": agent.paper_random, "paper_expert": agent.paper_expert, **row}
+    write_json(tmp / "table3.json", table3)
+    tracker.log_metrics({f"{who}_{k}": v for who in ("expert", "untrained_network", "uniform")
+                         for k, v in row[who].items()})
+    print(f"{env}: expert {row['expert']['mean']:.2f} ± {row['expert']['std']:.2f}, "
+          f"untrained net {row['untrained_network']['mean']:.2f}, uniform {row['uniform']['mean']:.2f}")
 
 
 if __name__ == "__main__":
