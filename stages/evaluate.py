@@ -13,7 +13,7 @@ import pandas as pd
 from icil.envs import spurious
 from icil.evaluation import EvalEnv, EvalJob, run_eval_job, scaled_return
 from icil.experts import MODEL_FILE, VECNORMALIZE_FILE
-from icil.seeding import derive_seed, episode_seeds, test_env_seed
+from icil.seeding import derive_seed, episode_seeds, held_out_env_seed
 from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setup
 from icil.tracking import ChildRun, stage_run
 from icil.training import load_checkpoint, select_state
@@ -48,7 +48,7 @@ def main() -> None:
             chunk = ok[start:start + per_chunk]
             members = [ckpt.members[i] for i in chunk]
             if split == "test":
-                envs = [EvalEnv(spurious.test_matrix(spec, test_env_seed(root, args.env, m.repetition)),
+                envs = [EvalEnv(spurious.test_matrix(spec, held_out_env_seed(root, args.env, m.repetition)),
                                 spurious.env_index_value(spec, None)) for m in members]
             else:
                 envs = [EvalEnv(spurious.train_matrix(spec, 0), spurious.env_index_value(spec, 0)) for _ in members]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, train_expert
 from icil.config import Params
+from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, train_expert
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
 from icil.table3 import table3_row
 from icil.tracking import Tracker, flatten, stage_run

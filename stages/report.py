@@ -8,7 +8,14 @@ import pandas as pd
 
 from icil import figures
 from icil.envs.registry import task_info
-from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setup, write_json
+from icil.stage import (
+    atomic_write_text,
+    parse_args,
+    read_json,
+    repo_root,
+    setup,
+    write_json,
+)
 from icil.tracking import stage_run
 
 

@@ -11,7 +11,14 @@ import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, ExpertTrainResult, build_kwargs, train_expert
+from icil.experts import (
+    MODEL_FILE,
+    VECNORMALIZE_FILE,
+    ExpertPolicy,
+    ExpertTrainResult,
+    build_kwargs,
+    train_expert,
+)
 
 torch.set_num_threads(1)
 

@@ -26,7 +26,7 @@ def member_seed(root: int, env: str, n_traj: int, repetition: int) -> int:
     return derive_seed(root, "member", env, n_traj, repetition)
 
 
-def test_env_seed(root: int, env: str, repetition: int) -> int:
+def held_out_env_seed(root: int, env: str, repetition: int) -> int:
     """The seed of repetition r's test environment: shared by every method and n_traj."""
     return derive_seed(root, "test-env", env, repetition)
 

@@ -1,0 +1,153 @@
+"""Time member-batched training against training the same members one at a time.
+
+Usage: python benchmarks/train_throughput.py [--iterations 2000] [--sequential-sample 10] [--methods bc bc_irm]
+
+For each method, the paper's CartPole grid slice of 50 members (n_traj in {1, 5, 10, 15, 20} x 10
+repetitions, the train stage's seeds) trains on a scripted-controller demonstration file:
+(a) batched: all members in one ``train_members`` call, in this process;
+(b) sequential: one ``train_members`` call per member. By default only the first
+    ``--sequential-sample`` members are timed and the total is extrapolated linearly to all members.
+
+Only the training loop is timed. Every ``train_members`` call also loads the demonstration file,
+builds the members' data and the method; that setup is measured by an identical call with
+``iterations=1`` and subtracted, so a timing covers ``iterations - 1`` iterations and is scaled by
+``iterations / (iterations - 1)``. The last line is ``speedup_vs_sequential: <bc's ratio>``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+torch.set_num_threads(1)
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import os  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from icil.config import TrainConfig  # noqa: E402
+from icil.envs.registry import task_info  # noqa: E402
+from icil.methods.base import TaskSpec  # noqa: E402
+from icil.methods.registry import method_schema, registered_methods  # noqa: E402
+from icil.seeding import member_seed  # noqa: E402
+from icil.training import Member, TrainJob, train_members  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import scripted_cartpole_demos  # noqa: E402
+
+ENV = "cartpole"
+ROOT_SEED = 0
+N_TRAJ = (1, 5, 10, 15, 20)
+REPETITIONS = 10
+POOL_STRIDE = max(N_TRAJ)
+EPISODES_PER_ENV = REPETITIONS * POOL_STRIDE  # disjoint repetitions, as the demos/train stages use
+MAX_STEPS = 200
+
+
+def _timed(job: TrainJob) -> tuple[float, np.ndarray]:
+    """Wall seconds of one ``train_members`` call and its loss history [points, M]."""
+    start = time.perf_counter()
+    result = train_members(job)
+    return time.perf_counter() - start, result.history["loss"]
+
+
+def _loop_seconds(job: TrainJob, iterations: int) -> tuple[float, float, np.ndarray]:
+    """(seconds of ``iterations`` training iterations without setup, setup seconds, loss history).
+
+    setup = a call with iterations=1 (file load, member data, method build, one iteration); the
+    difference covers iterations - 1 iterations and is scaled to ``iterations``.
+    """
+    one = dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=1))
+    setup, _ = _timed(one)
+    full, loss = _timed(job)
+    loop = max(full - setup, 0.0) * iterations / (iterations - 1)
+    return loop, setup, loss
+
+
+def _bench(method: str, demos_path: Path, task: TaskSpec, members: list[Member], iterations: int,
+           sample: int) -> float:
+    """Print one method's timings; returns sequential / batched seconds."""
+    config = method_schema(method, f"methods.{method}")()
+    train = dataclasses.replace(TrainConfig(), iterations=iterations)
+    job = TrainJob(method, config, task, train, demos_path, members, POOL_STRIDE, ENV, progress=False,
+                   torch_threads=1)
+    n = len(members)
+    # Warm-up (lazy torch initialisation, allocator, file cache); not timed.
+    train_members(dataclasses.replace(job, train=dataclasses.replace(train, iterations=5)))
+
+    batched, batched_setup, batched_loss = _loop_seconds(job, iterations)
+
+    timed = members[:sample]
+    seq_loops, seq_setups, max_diff = [], [], 0.0
+    for i, m in enumerate(timed):
+        loop, setup, loss = _loop_seconds(dataclasses.replace(job, members=[m]), iterations)
+        seq_loops.append(loop)
+        seq_setups.append(setup)
+        max_diff = max(max_diff, float(np.abs(loss[:, 0] - batched_loss[:, i]).max()))
+    measured = float(np.sum(seq_loops))
+    sequential = measured * n / len(timed)
+    extrapolated = len(timed) < n
+
+    batched_rate = n * iterations / batched
+    seq_rate = n * iterations / sequential
+    speedup = sequential / batched
+    print(f"[{method}] {n} members x {iterations} iterations (setup excluded: file load + data + model build "
+          f"+ 1 iteration, measured by an iterations=1 call and subtracted)")
+    print(f"[{method}] batched:    {batched:8.2f} s  ({batched_rate:10.0f} member-iterations/s); "
+          f"setup of the call {batched_setup:.3f} s, excluded")
+    if extrapolated:
+        print(f"[{method}] sequential: {sequential:8.2f} s  ({seq_rate:10.0f} member-iterations/s) "
+              f"EXTRAPOLATED linearly to {n} members from the first {len(timed)} timed one by one "
+              f"({measured:.2f} s measured, {measured / len(timed):.3f} s/member, "
+              f"min {min(seq_loops):.3f} max {max(seq_loops):.3f})")
+    else:
+        print(f"[{method}] sequential: {sequential:8.2f} s  ({seq_rate:10.0f} member-iterations/s) "
+              f"MEASURED: all {n} members timed one by one "
+              f"({sequential / n:.3f} s/member, min {min(seq_loops):.3f} max {max(seq_loops):.3f})")
+    print(f"[{method}] sequential setup per call {np.mean(seq_setups):.3f} s (excluded; "
+          f"{np.mean(seq_setups) * n:.2f} s for {n} calls)")
+    print(f"[{method}] same results check: max |loss_sequential - loss_batched| over {len(timed)} members "
+          f"= {max_diff:.2e}")
+    print(f"speedup_vs_sequential[{method}]: {speedup:.2f}")
+    return speedup
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--iterations", type=int, default=2000, help="training iterations per member (>= 2)")
+    parser.add_argument("--sequential-sample", type=int, default=10,
+                        help="members timed one by one; the sequential total is extrapolated from them "
+                             "(50 times every member)")
+    parser.add_argument("--methods", nargs="+", default=registered_methods(), choices=registered_methods())
+    args = parser.parse_args()
+    if args.iterations < 2:
+        parser.error("--iterations must be >= 2 (one iteration is the setup measurement)")
+    n_members = len(N_TRAJ) * REPETITIONS
+    if not 1 <= args.sequential_sample <= n_members:
+        parser.error(f"--sequential-sample must be in 1..{n_members}")
+
+    print(f"machine: python {platform.python_version()}, torch {torch.__version__}, "
+          f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()}")
+    members = [Member(n, r, member_seed(ROOT_SEED, ENV, n, r)) for n in N_TRAJ for r in range(REPETITIONS)]
+    with tempfile.TemporaryDirectory() as tmp:
+        demos_path = Path(tmp) / "demos.npz"
+        start = time.perf_counter()
+        demos = scripted_cartpole_demos(demos_path, EPISODES_PER_ENV, MAX_STEPS)
+        print(f"demonstrations: scripted CartPole, {EPISODES_PER_ENV} episodes x {demos.n_envs} envs "
+              f"(<= {MAX_STEPS} steps), {len(demos.actions)} transitions, built in "
+              f"{time.perf_counter() - start:.1f} s (not timed below)")
+        task = TaskSpec(demos.obs_dim, task_info("CartPole-v1").n_actions, demos.n_envs)
+        speedups = {m: _bench(m, demos_path, task, members, args.iterations, args.sequential_sample)
+                    for m in args.methods}
+    if "bc" in speedups:
+        print(f"speedup_vs_sequential: {speedups['bc']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

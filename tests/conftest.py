@@ -1,0 +1,28 @@
+"""Shared fixtures. Tests use real gymnasium, SB3, DVC and MLflow with small budgets."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+os.environ.setdefault("DVC_NO_ANALYTICS", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def cartpole_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small real demonstration file: a balancing controller in two spurious CartPole envs."""
+    from helpers import scripted_cartpole_demos
+
+    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
+    scripted_cartpole_demos(path, episodes_per_env=6, max_steps=60)
+    return path

@@ -1,0 +1,66 @@
+"""params.yaml validation: a bad key, type or value stops with a message naming the key."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import REPO
+
+from icil.config import ConfigError, load_params
+
+
+def write_params(tmp_path: Path, edit) -> Path:
+    data = yaml.safe_load((REPO / "params.yaml").read_text())
+    edit(data)
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_repository_params_are_valid() -> None:
+    params = load_params(REPO / "params.yaml")
+    assert params.train.iterations == 10_000 and params.train.batch_size == 64
+    assert set(params.grid.methods) <= set(params.methods)
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda d: d["train"].update(batch_sise=32), "train.batch_sise"),
+    (lambda d: d["train"].update(batch_size="many"), "train.batch_size"),
+    (lambda d: d["train"].update(learning_rate=-1.0), "train.learning_rate"),
+    (lambda d: d["train"].update(activation="gelu"), "train.activation"),
+    (lambda d: d["methods"]["bc_irm"]["irm"].update(penalty_weight=-3), "methods.bc_irm.irm.penalty_weight"),
+    (lambda d: d["methods"]["bc_irm"]["irm"].update(lambda_=3), "methods.bc_irm.irm.lambda_"),
+    (lambda d: d["experts"]["agents"]["cartpole"].update(algo="sac"), "experts.agents.cartpole.algo"),
+    (lambda d: d["grid"].update(methods=["bc", "gail"]), "grid.methods[1]"),
+    (lambda d: d["grid"].update(repetitions=0), "grid.repetitions"),
+    (lambda d: d.update(trian={}), "trian"),
+    (lambda d: d["demos"].update(trajectories_per_env=50), "demos.trajectories_per_env"),
+    (lambda d: d["evaluate"].update(test_episodes=0), "evaluate.test_episodes"),
+    (lambda d: d["spurious"].update(n_noise=-1), "spurious.n_noise"),
+])
+def test_bad_params_name_the_key(tmp_path: Path, edit, key: str) -> None:
+    path = write_params(tmp_path, edit)
+    with pytest.raises(ConfigError) as err:
+        load_params(path)
+    assert f"'{key}'" in str(err.value)
+
+
+def test_method_sections_are_typed(tmp_path: Path) -> None:
+    path = write_params(tmp_path, lambda d: d["methods"].update(unknown_method={}))
+    with pytest.raises(ConfigError, match="methods.unknown_method"):
+        load_params(path)
+
+
+def test_stage_stops_before_any_work_and_names_the_key(tmp_path: Path) -> None:
+    path = write_params(tmp_path, lambda d: d["train"].update(iterations="ten"))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, str(REPO / "stages" / "train.py"), "--env", "cartpole", "--method", "bc",
+                           "--demos", str(tmp_path / "missing.npz"), "--out", str(out), "--params", str(path)],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "'train.iterations'" in proc.stderr
+    assert not out.exists()

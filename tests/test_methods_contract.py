@@ -1,0 +1,126 @@
+"""The contract every registered method keeps, and known-answer checks of BC and IRMv1."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from icil.config import IRMConfig, TrainConfig, parse_section
+from icil.data import demos as demo_io
+from icil.methods.base import Batch, TaskSpec
+from icil.methods.irm import irmv1_objective
+from icil.methods.registry import build_method, method_schema, registered_methods
+from icil.training import Member, TrainJob, train_members
+
+ITERS = 60
+ALL_METHODS = registered_methods()
+
+
+def default_config(name: str):
+    return parse_section({}, method_schema(name, f"methods.{name}"), f"methods.{name}")
+
+
+def job(name: str, demos_path: Path, members: list[Member], iterations: int = ITERS) -> TrainJob:
+    demos = demo_io.load(demos_path)
+    task = TaskSpec(demos.obs_dim, 2, demos.n_envs)
+    return TrainJob(name, default_config(name), task, TrainConfig(iterations=iterations, log_every=20),
+                    demos_path, members, pool_stride=3, env_name="cartpole", progress=False)
+
+
+MEMBERS = [Member(1, 0, 11), Member(3, 0, 12), Member(2, 1, 13), Member(3, 1, 14)]
+
+
+@pytest.mark.parametrize("name", ALL_METHODS)
+def test_members_do_not_depend_on_their_batch(name: str, cartpole_demos: Path) -> None:
+    together = train_members(job(name, cartpole_demos, MEMBERS))
+    alone = [train_members(job(name, cartpole_demos, [m])) for m in (MEMBERS[0], MEMBERS[3])]
+    for position, single in zip((0, 3), alone):
+        for key, value in together.state_dict.items():
+            torch.testing.assert_close(value[position], single.state_dict[key][0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(together.history["loss"][:, position], single.history["loss"][:, 0],
+                                   rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ALL_METHODS)
+def test_training_is_deterministic(name: str, cartpole_demos: Path) -> None:
+    a = train_members(job(name, cartpole_demos, MEMBERS[:2]))
+    b = train_members(job(name, cartpole_demos, MEMBERS[:2]))
+    for key in a.state_dict:
+        assert torch.equal(a.state_dict[key], b.state_dict[key])
+    assert all(np.array_equal(a.history[k], b.history[k]) for k in a.history)
+
+
+@pytest.mark.parametrize("name", ALL_METHODS)
+def test_training_reduces_the_imitation_loss(name: str, cartpole_demos: Path) -> None:
+    result = train_members(job(name, cartpole_demos, MEMBERS, iterations=300))
+    risks = sum(result.history[k] for k in result.history if k.startswith("risk_env"))
+    assert np.all(risks[-1] < 0.6 * risks[0])
+    assert result.state_dict and all(v.shape[0] == len(MEMBERS) for v in result.state_dict.values())
+
+
+@pytest.mark.parametrize("name", ALL_METHODS)
+def test_policy_logits_shape_and_every_parameter_learns(name: str) -> None:
+    task = TaskSpec(obs_dim=7, n_actions=3, n_envs=2)
+    method = build_method(name, default_config(name), task, TrainConfig(), [1, 2, 3])
+    obs = torch.randn(3, 2, 8, 7)
+    batch = Batch(obs, torch.randint(0, 3, (3, 2, 8)), torch.randn(3, 2, 8, 7))
+    assert method.policy_logits(obs.reshape(3, 16, 7)).shape == (3, 16, 3)
+    before = {k: v.detach().clone() for k, v in method.named_parameters()}
+    metrics = method.train_step(batch, 0)
+    assert metrics["loss"].shape == (3,)
+    for key, value in method.named_parameters():
+        assert not torch.equal(before[key], value.detach()), f"{name}: {key} was not updated"
+
+
+def test_bc_recovers_the_expert_action_distribution() -> None:
+    """One state, an expert that picks action 0/1/2 with probabilities 0.6/0.3/0.1."""
+    task = TaskSpec(obs_dim=2, n_actions=3, n_envs=2)
+    method = build_method("bc", default_config("bc"), task, TrainConfig(learning_rate=1e-2), [5, 6])
+    probs = torch.tensor([0.6, 0.3, 0.1])
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.ones(2, 2, 500, 2)
+    for it in range(400):
+        actions = torch.multinomial(probs, 2 * 2 * 500, replacement=True, generator=gen).reshape(2, 2, 500)
+        method.train_step(Batch(obs, actions, obs), it)
+    learnt = torch.softmax(method.policy_logits(obs[:, 0, :1]), -1)[:, 0]
+    torch.testing.assert_close(learnt, probs.expand(2, 3), atol=0.03, rtol=0)
+
+
+def test_irmv1_penalty_is_the_squared_gradient_at_unit_scale() -> None:
+    """Compare the autograd penalty with a central finite difference of each environment's risk."""
+    torch.manual_seed(0)
+    logits = torch.randn(2, 2, 16, 3, dtype=torch.float64)
+    actions = torch.randint(0, 3, (2, 2, 16))
+
+    def risks(scale: torch.Tensor) -> torch.Tensor:
+        scaled = logits * scale
+        ce = torch.nn.functional.cross_entropy(scaled.reshape(-1, 3), actions.reshape(-1), reduction="none")
+        return ce.reshape(2, 2, 16).mean(-1)
+
+    cfg = IRMConfig(penalty_weight=5.0, anneal_iters=0, rescale=False)
+    loss, r, penalty = irmv1_objective(lambda w: risks(w.double()), cfg, 0, 2, 2)
+    eps = 1e-6
+    ones = torch.ones(2, 2, 1, 1, dtype=torch.float64)
+    numeric = torch.zeros(2, 2, dtype=torch.float64)
+    for m in range(2):
+        for e in range(2):
+            up, down = ones.clone(), ones.clone()
+            up[m, e] += eps
+            down[m, e] -= eps
+            numeric[m, e] = (risks(up)[m, e] - risks(down)[m, e]) / (2 * eps)
+    torch.testing.assert_close(penalty.double(), numeric.pow(2), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(loss.double(), r.sum(1).double() + 5.0 * penalty.sum(1).double())
+
+
+def test_irm_with_zero_penalty_equals_bc(cartpole_demos: Path) -> None:
+    """bc_irm with lambda = 0 throughout is BC (the same gradient up to rounding)."""
+    bc = train_members(job("bc", cartpole_demos, MEMBERS[:2]))
+    cfg = default_config("bc_irm")
+    cfg.irm = IRMConfig(penalty_weight=0.0, anneal_iters=0, anneal_weight=0.0)
+    irm_job = job("bc_irm", cartpole_demos, MEMBERS[:2])
+    irm = train_members(TrainJob(**{**irm_job.__dict__, "method_config": cfg}))
+    for key, value in bc.state_dict.items():
+        torch.testing.assert_close(value, irm.state_dict[key], rtol=1e-4, atol=1e-5)

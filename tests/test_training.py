@@ -1,0 +1,100 @@
+"""The member-batched engine: data selection, worker split, non-finite members, checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from icil.config import TrainConfig
+from icil.data import demos as demo_io
+from icil.methods.base import TaskSpec
+from icil.methods.bc import BCConfig
+from icil.training import (
+    Member,
+    MemberData,
+    MinibatchSampler,
+    NonFiniteLossError,
+    TrainJob,
+    load_checkpoint,
+    save_checkpoint,
+    split_members,
+    train_members,
+    train_parallel,
+)
+
+MEMBERS = [Member(1, 0, 21), Member(2, 0, 22), Member(3, 1, 23)]
+
+
+def bc_job(demos_path: Path, members: list[Member], **train) -> TrainJob:
+    demos = demo_io.load(demos_path)
+    cfg = TrainConfig(**{"iterations": 40, "log_every": 10, **train})
+    return TrainJob("bc", BCConfig(), TaskSpec(demos.obs_dim, 2, demos.n_envs), cfg, demos_path, members,
+                    pool_stride=3, env_name="cartpole", progress=False)
+
+
+def test_repetitions_use_disjoint_trajectories(cartpole_demos: Path) -> None:
+    demos = demo_io.load(cartpole_demos)
+    data = MemberData.from_demos(demos, [Member(3, 0, 1), Member(3, 1, 2)], pool_stride=3)
+    for e in range(2):
+        first = data.obs[0, e, : data.counts[0, e]].numpy()
+        second = data.obs[1, e, : data.counts[1, e]].numpy()
+        assert not (set(map(bytes, first)) & set(map(bytes, second)))
+        expected = demos.select(e, range(0, 3))
+        np.testing.assert_array_equal(first, demos.observations[expected])
+
+
+def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
+    demos = demo_io.load(cartpole_demos)
+    data = MemberData.from_demos(demos, MEMBERS, pool_stride=3)
+    sampler = MinibatchSampler(data, MEMBERS, per_env=8)
+    batch = sampler.sample()
+    assert batch.obs.shape == (3, 2, 8, demos.obs_dim)
+    # every sampled observation belongs to that member's own data of that environment
+    for m in range(3):
+        for e in range(2):
+            own = {bytes(x) for x in data.obs[m, e, : data.counts[m, e]].numpy()}
+            assert {bytes(x) for x in batch.obs[m, e].numpy()} <= own
+
+
+def test_worker_split_does_not_change_results(cartpole_demos: Path) -> None:
+    job = bc_job(cartpole_demos, MEMBERS)
+    single = train_members(job)
+    split = train_parallel(job, workers=2)
+    assert [m.seed for m in split.members] == [m.seed for m in MEMBERS]
+    for key, value in single.state_dict.items():
+        torch.testing.assert_close(value, split.state_dict[key], rtol=1e-5, atol=1e-6)
+
+
+def test_split_members_keeps_order() -> None:
+    groups = split_members(MEMBERS * 3, 2)
+    assert [m for g in groups for m in g] == MEMBERS * 3 and len(groups) == 2
+    assert len(split_members(MEMBERS[:1], 4)) == 1
+
+
+def test_nonfinite_loss_stops_with_the_member_named(cartpole_demos: Path) -> None:
+    with pytest.raises(NonFiniteLossError, match=r"member n_traj=\d, repetition=\d .* iteration \d+"):
+        train_members(bc_job(cartpole_demos, MEMBERS, learning_rate=1e30))
+
+
+def test_nonfinite_member_is_marked_failed(cartpole_demos: Path) -> None:
+    result = train_members(bc_job(cartpole_demos, MEMBERS, learning_rate=1e30, on_nonfinite="mark_failed"))
+    assert result.failed.any()
+    assert np.all(result.failed_at[result.failed] >= 0) and np.all(result.failed_at[~result.failed] == -1)
+
+
+def test_checkpoint_round_trip_and_errors(cartpole_demos: Path, tmp_path: Path) -> None:
+    job = bc_job(cartpole_demos, MEMBERS)
+    result = train_members(job)
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, "bc", "cartpole", job.task, result)
+    ckpt = load_checkpoint(path)
+    assert ckpt.members == MEMBERS and ckpt.task == job.task
+    assert all(torch.equal(ckpt.state_dict[k], v) for k, v in result.state_dict.items())
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.pt"):
+        load_checkpoint(tmp_path / "bad.pt")
