@@ -16,30 +16,28 @@ builds the members' data and the method; that setup is measured by an identical 
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
 import torch
 
+from icil.config import TrainConfig
+from icil.envs.registry import task_info
+from icil.methods.base import TaskSpec
+from icil.methods.registry import method_schema, registered_methods
+from icil.seeding import member_seed
+from icil.training import Member, TrainJob, train_members
+
 torch.set_num_threads(1)
-
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import os  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from icil.config import TrainConfig  # noqa: E402
-from icil.envs.registry import task_info  # noqa: E402
-from icil.methods.base import TaskSpec  # noqa: E402
-from icil.methods.registry import method_schema, registered_methods  # noqa: E402
-from icil.seeding import member_seed  # noqa: E402
-from icil.training import Member, TrainJob, train_members  # noqa: E402
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from helpers import scripted_cartpole_demos  # noqa: E402
+from helpers import scripted_cartpole_demos  # tests/ is not a package
 
 ENV = "cartpole"
 ROOT_SEED = 0
@@ -48,6 +46,7 @@ REPETITIONS = 10
 POOL_STRIDE = max(N_TRAJ)
 EPISODES_PER_ENV = REPETITIONS * POOL_STRIDE  # disjoint repetitions, as the demos/train stages use
 MAX_STEPS = 200
+DEFAULT_SAMPLE = 10
 
 
 def _timed(job: TrainJob) -> tuple[float, np.ndarray]:
@@ -110,6 +109,13 @@ def _bench(method: str, demos_path: Path, task: TaskSpec, members: list[Member],
         print(f"[{method}] sequential: {sequential:8.2f} s  ({seq_rate:10.0f} member-iterations/s) "
               f"MEASURED: all {n} members timed one by one "
               f"({sequential / n:.3f} s/member, min {min(seq_loops):.3f} max {max(seq_loops):.3f})")
+    by_n = {k: np.mean([t for t, m in zip(seq_loops, timed) if m.n_traj == k]) for k in sorted({m.n_traj for m in timed})}
+    print(f"[{method}] sequential s/member by n_traj (timed members): "
+          + ", ".join(f"n_traj={k}: {v:.3f}" for k, v in by_n.items()))
+    if not extrapolated and n > DEFAULT_SAMPLE:
+        first = float(np.sum(seq_loops[:DEFAULT_SAMPLE])) * n / DEFAULT_SAMPLE
+        print(f"[{method}] extrapolation check: the first {DEFAULT_SAMPLE} members alone would give "
+              f"{first:.2f} s ({first / sequential - 1:+.1%} vs measured), speedup {first / batched:.2f}")
     print(f"[{method}] sequential setup per call {np.mean(seq_setups):.3f} s (excluded; "
           f"{np.mean(seq_setups) * n:.2f} s for {n} calls)")
     print(f"[{method}] same results check: max |loss_sequential - loss_batched| over {len(timed)} members "
@@ -121,10 +127,12 @@ def _bench(method: str, demos_path: Path, task: TaskSpec, members: list[Member],
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=2000, help="training iterations per member (>= 2)")
-    parser.add_argument("--sequential-sample", type=int, default=10,
+    parser.add_argument("--sequential-sample", type=int, default=DEFAULT_SAMPLE,
                         help="members timed one by one; the sequential total is extrapolated from them "
                              "(50 times every member)")
     parser.add_argument("--methods", nargs="+", default=registered_methods(), choices=registered_methods())
+    parser.add_argument("--flush-denormal", action="store_true",
+                        help="torch.set_flush_denormal(True) for both sides (the train stage does not set it)")
     args = parser.parse_args()
     if args.iterations < 2:
         parser.error("--iterations must be >= 2 (one iteration is the setup measurement)")
@@ -132,8 +140,11 @@ def main() -> None:
     if not 1 <= args.sequential_sample <= n_members:
         parser.error(f"--sequential-sample must be in 1..{n_members}")
 
+    if args.flush_denormal and not torch.set_flush_denormal(True):
+        parser.error("--flush-denormal: this CPU does not support flushing denormals")
     print(f"machine: python {platform.python_version()}, torch {torch.__version__}, "
-          f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()}")
+          f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()}, "
+          f"flush denormals {'on' if args.flush_denormal else 'off (as in the train stage)'}")
     members = [Member(n, r, member_seed(ROOT_SEED, ENV, n, r)) for n in N_TRAJ for r in range(REPETITIONS)]
     with tempfile.TemporaryDirectory() as tmp:
         demos_path = Path(tmp) / "demos.npz"

@@ -1,0 +1,74 @@
+"""End to end: `dvc repro` of every stage on the tiny profile, in a temporary git repository,
+with real SB3 experts, real DVC and a real MLflow store; then a no-op repro and a one-key change."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+from omegaconf import OmegaConf
+
+from pipeline_utils import dvc, make_repo
+
+pytestmark = pytest.mark.slow
+
+
+def ran_stages(output: str) -> set[str]:
+    return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    root = make_repo(tmp_path_factory.mktemp("pipeline"))
+    return root, dvc("repro", cwd=root)
+
+
+def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
+    root, output = repo
+    params = OmegaConf.load(root / "params.yaml")
+    envs, methods = list(params.grid.envs), list(params.grid.methods)
+    expected = ({f"experts@{e}" for e in envs} | {f"demos@{e}" for e in envs}
+                | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods} | {"report"})
+    assert ran_stages(output) == expected
+    for name in ("figure3_scaled_test_return.png", "figure6_train_vs_test.png", "table3.md", "summary.md",
+                 "metrics.json"):
+        assert (root / "reports" / name).stat().st_size > 100
+    table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
+    members = len(params.grid.n_traj) * params.grid.repetitions
+    assert len(table) == 2 * members and set(table.split) == {"test", "train"}
+    assert table.scaled_return.notna().all()
+    assert "CartPole" in (root / "reports/table3.md").read_text()
+
+
+def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
+    root, _ = repo
+    client = MlflowClient(tracking_uri=f"sqlite:///{root / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("icil/train")
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert {r.data.tags["dvc.stage"] for r in parents} == {f"train@{e}-{m}" for e in ("acrobot", "cartpole")
+                                                             for m in ("bc", "bc_irm")}
+    assert len(children) == 4 * 4
+    child = children[0]
+    assert {"env", "method", "n_traj", "seed", "git.commit"} <= set(child.data.tags)
+    curve = client.get_metric_history(child.info.run_id, "loss")
+    assert len(curve) == 4 and sorted(m.step for m in curve) == [50, 100, 150, 200]
+    assert client.get_experiment_by_name("icil/evaluate") is not None
+
+
+def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(repo: tuple[Path, str]) -> None:
+    root, _ = repo
+    assert ran_stages(dvc("repro", cwd=root)) == set()
+    params = root / "params.yaml"
+    params.write_text(params.read_text().replace("test_episodes: 6", "test_episodes: 4"))
+    changed = ran_stages(dvc("repro", cwd=root))
+    assert changed == {f"evaluate@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm")} | {"report"}
+    table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
+    assert set(table[table.split == "test"].n_episodes) == {4}
+    # a runtime-only setting changes no result, so nothing re-runs
+    params.write_text(params.read_text().replace("workers: 1", "workers: 2"))
+    assert ran_stages(dvc("repro", cwd=root)) == set()
