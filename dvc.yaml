@@ -32,6 +32,8 @@ stages:
       - src/icil/data/collect.py
       - src/icil/data/demos.py
       - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/seeding.py
       - data/experts/${item.env}
     params:
       - envs.${item.env}
@@ -51,6 +53,8 @@ stages:
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/seeding.py
+      - src/icil/data/demos.py
       - data/demos/${item.env}.npz
     params:
       - grid.n_traj
@@ -65,14 +69,17 @@ stages:
     matrix:
       env: ${grid.envs}
       method: ${grid.methods}
-    cmd: python stages/evaluate.py --env ${item.env} --method ${item.method} --model runs/train/${item.env}/${item.method} --experts data/experts/${item.env} --demos data/demos/${item.env}.npz --out runs/eval/${item.env}/${item.method}.csv
+    cmd: python stages/evaluate.py --env ${item.env} --method ${item.method} --model runs/train/${item.env}/${item.method} --experts data/experts/${item.env} --out runs/eval/${item.env}/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
       - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/seeding.py
       - runs/train/${item.env}/${item.method}
       - data/experts/${item.env}
-      - data/demos/${item.env}.npz
     params:
       - envs.${item.env}
       - spurious

@@ -6,8 +6,7 @@ from pathlib import Path
 
 from icil.data.collect import collect_demonstrations
 from icil.data.demos import save
-from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy
-from icil.stage import parse_args, repo_root, setup
+from icil.stage import load_expert, parse_args, repo_root, setup
 from icil.tracking import flatten, stage_run
 
 
@@ -15,9 +14,7 @@ def main() -> None:
     args = parse_args("Collect expert demonstrations in the training environments.", "env", "experts", "out")
     params = setup(args.params)
     gym_id = params.env(args.env).gym_id
-    experts = Path(args.experts)
-    vecnorm = experts / VECNORMALIZE_FILE
-    expert = ExpertPolicy.load(experts / MODEL_FILE, vecnorm if vecnorm.exists() else None)
+    expert = load_expert(Path(args.experts))
     with stage_run(params.tracking.enabled, repo_root(), "demos", f"demos@{args.env}", {"env": args.env},
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"spurious": params.spurious, "demos": params.demos, "seed": params.grid.seed}))

@@ -12,16 +12,22 @@ import pandas as pd
 
 from icil.envs import spurious
 from icil.evaluation import EvalEnv, EvalJob, run_eval_job, scaled_return
-from icil.experts import MODEL_FILE, VECNORMALIZE_FILE
 from icil.seeding import derive_seed, episode_seeds, held_out_env_seed
-from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setup
+from icil.stage import (
+    atomic_write_text,
+    expert_files,
+    parse_args,
+    read_json,
+    repo_root,
+    setup,
+)
 from icil.tracking import ChildRun, stage_run
 from icil.training import load_checkpoint, select_state
 
 
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
-                      "demos", "out")
+                      "out")
     params = setup(args.params)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
@@ -35,7 +41,7 @@ def main() -> None:
     table3 = read_json(experts / "table3.json", "Table 3 measurements")
     random_ret = table3[params.experts.random_baseline]["mean"]
     expert_ret = table3["expert"]["mean"]
-    vecnorm = experts / VECNORMALIZE_FILE
+    model_file, vecnorm = expert_files(experts)
     root = params.grid.seed
     splits = {"test": params.evaluate.test_episodes, "train": params.evaluate.train_episodes}
     ok = [i for i, failed in enumerate(ckpt.failed) if not failed]
@@ -55,7 +61,7 @@ def main() -> None:
             seeds = [episode_seeds(root, args.env, "eval", split, m.repetition, count=episodes) for m in members]
             jobs.append(EvalJob(args.method, params.method(args.method), ckpt.task, params.train, members,
                                 select_state(ckpt.state_dict, chunk), gym_id, envs, seeds, spec,
-                                str(experts / MODEL_FILE), str(vecnorm) if vecnorm.exists() else None,
+                                str(model_file), str(vecnorm) if vecnorm else None,
                                 derive_seed(root, args.env, "eval-state-noise", split, start),
                                 params.runtime.torch_threads, params.runtime.progress))
             keys.append((split, chunk))

@@ -8,9 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from conftest import REPO
+from omegaconf import OmegaConf
 
 PROFILE = REPO / "tests" / "profiles" / "tiny.yaml"
 

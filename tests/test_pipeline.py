@@ -10,7 +10,6 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
-
 from pipeline_utils import dvc, make_repo
 
 pytestmark = pytest.mark.slow

@@ -10,11 +10,36 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from icil.config import ConfigError, Params, load_params
+
+if TYPE_CHECKING:
+    from icil.experts import ExpertPolicy
+
+
+def expert_files(folder: Path) -> tuple[Path, Path | None]:
+    """The expert stage's model file and (if the expert normalises observations) its statistics."""
+    from icil.experts import MODEL_FILE, VECNORMALIZE_FILE
+
+    model = folder / MODEL_FILE
+    if not model.exists():
+        raise SystemExit(f"error: expert model not found: {model} (run `dvc repro experts`)")
+    vecnorm = folder / VECNORMALIZE_FILE
+    return model, vecnorm if vecnorm.exists() else None
+
+
+def load_expert(folder: Path) -> "ExpertPolicy":
+    """The expert saved by the experts stage in ``folder``; a bad file exits naming it."""
+    from icil.experts import ExpertPolicy
+
+    model, vecnorm = expert_files(folder)
+    try:
+        return ExpertPolicy.load(model, vecnorm)
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
 
 
 def parse_args(description: str, *flags: str, argv: list[str] | None = None) -> argparse.Namespace:

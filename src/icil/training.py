@@ -150,6 +150,8 @@ class TrainJob:
 def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     """Train ``job.members`` as one batched model."""
     torch.set_num_threads(job.torch_threads)
+    # Tiny gradients of well-fitted members turn denormal and slow every batched matmul ~2x.
+    torch.set_flush_denormal(True)
     start = time.perf_counter()
     demos = demo_io.load(job.demos_path)
     data = MemberData.from_demos(demos, job.members, job.pool_stride)

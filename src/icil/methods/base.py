@@ -46,6 +46,14 @@ class Batch:
                 self.next_obs.reshape(m, e * b, d))
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam over member-batched parameters: elementwise, so exactly M independent Adams.
+
+    The fused kernel does one pass per tensor instead of a dozen (3x faster on these shapes).
+    """
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 class Method(nn.Module, ABC):
     """Base of every method. Subclasses build their member-batched networks in ``__init__``.
 
@@ -104,7 +112,7 @@ class RiskMethod(Method):
 
     def optimisers(self) -> list[torch.optim.Optimizer]:
         if not hasattr(self, "_optimisers"):
-            self._optimisers = [torch.optim.Adam(self.parameters(), lr=self.train_cfg.learning_rate)]
+            self._optimisers = [adam(self.parameters(), self.train_cfg.learning_rate)]
         return self._optimisers
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:

@@ -1,0 +1,33 @@
+# Two commands do all the set-up on a fresh machine:
+#   make repro   install into .venv and regenerate every result (`dvc repro`)
+#   make test    install into .venv and run the whole test suite
+PYTHON ?= python3.11
+VENV := .venv
+export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
+export MLFLOW_DISABLE_TELEMETRY := true
+export DVC_NO_ANALYTICS := 1
+export MPLBACKEND := Agg
+export PYGAME_HIDE_SUPPORT_PROMPT := 1
+
+.PHONY: install repro test ui bench
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet torch==2.13.0 -c constraints.txt
+	$(VENV)/bin/pip install --quiet -c constraints.txt -e '.[test]'
+	touch $@
+
+install: $(VENV)/.installed
+
+repro: install
+	dvc repro
+
+test: install
+	pytest
+
+ui: install
+	mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+
+bench: install
+	python benchmarks/train_throughput.py
+	python benchmarks/rollout_speed.py
