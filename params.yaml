@@ -105,7 +105,8 @@ methods:
 
 evaluate:
   test_episodes: 300
-  train_episodes: 300       # in training environment 0 (Figure 6)
+  train_episodes: 300       # in training environment 0 (Figure 6) ...
+  train_split_envs: [acrobot, cartpole]   # ... for these tasks (LunarLander's Box2D rollouts are the slow part)
   chunk_slots: 5000
 
 report:

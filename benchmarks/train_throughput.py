@@ -131,8 +131,6 @@ def main() -> None:
                         help="members timed one by one; the sequential total is extrapolated from them "
                              "(50 times every member)")
     parser.add_argument("--methods", nargs="+", default=registered_methods(), choices=registered_methods())
-    parser.add_argument("--flush-denormal", action="store_true",
-                        help="torch.set_flush_denormal(True) for both sides (the train stage does not set it)")
     args = parser.parse_args()
     if args.iterations < 2:
         parser.error("--iterations must be >= 2 (one iteration is the setup measurement)")
@@ -140,11 +138,9 @@ def main() -> None:
     if not 1 <= args.sequential_sample <= n_members:
         parser.error(f"--sequential-sample must be in 1..{n_members}")
 
-    if args.flush_denormal and not torch.set_flush_denormal(True):
-        parser.error("--flush-denormal: this CPU does not support flushing denormals")
     print(f"machine: python {platform.python_version()}, torch {torch.__version__}, "
-          f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()}, "
-          f"flush denormals {'on' if args.flush_denormal else 'off (as in the train stage)'}")
+          f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()} "
+          f"(the engine flushes denormals on both sides)")
     members = [Member(n, r, member_seed(ROOT_SEED, ENV, n, r)) for n in N_TRAJ for r in range(REPETITIONS)]
     with tempfile.TemporaryDirectory() as tmp:
         demos_path = Path(tmp) / "demos.npz"

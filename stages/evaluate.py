@@ -43,7 +43,8 @@ def main() -> None:
     expert_ret = table3["expert"]["mean"]
     model_file, vecnorm = expert_files(experts)
     root = params.grid.seed
-    splits = {"test": params.evaluate.test_episodes, "train": params.evaluate.train_episodes}
+    train_episodes = params.evaluate.train_episodes if args.env in params.evaluate.train_split_envs else 0
+    splits = {"test": params.evaluate.test_episodes, "train": train_episodes}
     ok = [i for i, failed in enumerate(ckpt.failed) if not failed]
     jobs, keys = [], []
     for split, episodes in splits.items():

@@ -138,6 +138,8 @@ class EvaluateConfig:
 
     test_episodes: int = bounded(300, ge=1)
     train_episodes: int = bounded(300, ge=0, doc="episodes in training environment 0 (Figure 6); 0 to skip")
+    train_split_envs: list[str] = bounded(["acrobot", "cartpole"],
+                                          doc="tasks whose members are also evaluated in training environment 0")
     chunk_slots: int = bounded(5000, ge=1, doc="episodes stepped together (memory bound for pooled envs)")
 
 
