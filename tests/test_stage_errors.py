@@ -1,0 +1,55 @@
+"""Stage scripts: bad inputs stop with a message naming the file; outputs are all-or-nothing."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO
+from icil.stage import atomic_dir, atomic_write_text
+
+
+def run_stage(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "stages" / f"{name}.py"), *args,
+                           "--params", str(REPO / "params.yaml")], capture_output=True, text=True, cwd=cwd)
+
+
+def test_missing_expert_is_named(tmp_path: Path) -> None:
+    proc = run_stage("demos", "--env", "cartpole", "--experts", str(tmp_path / "nowhere"),
+                     "--out", str(tmp_path / "d.npz"), cwd=tmp_path)
+    assert proc.returncode != 0
+    assert f"expert model not found: {tmp_path / 'nowhere' / 'model.zip'}" in proc.stderr
+    assert not (tmp_path / "d.npz").exists()
+
+
+def test_corrupt_demonstrations_are_named(tmp_path: Path) -> None:
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(b"PK\x03\x04 definitely not a zip")
+    proc = run_stage("train", "--env", "cartpole", "--method", "bc", "--demos", str(bad),
+                     "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert proc.returncode != 0 and str(bad) in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_checkpoint_is_named(tmp_path: Path) -> None:
+    proc = run_stage("evaluate", "--env", "cartpole", "--method", "bc", "--model", str(tmp_path / "m"),
+                     "--experts", str(tmp_path / "e"), "--out", str(tmp_path / "o.csv"), cwd=tmp_path)
+    assert proc.returncode != 0 and str(tmp_path / "m" / "model.pt") in proc.stderr
+
+
+def test_atomic_dir_is_all_or_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    with atomic_dir(out) as tmp:
+        (tmp / "a").write_text("first")
+    assert (out / "a").read_text() == "first"
+    with pytest.raises(RuntimeError):
+        with atomic_dir(out) as tmp:
+            (tmp / "a").write_text("half")
+            raise RuntimeError("killed")
+    assert (out / "a").read_text() == "first"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    atomic_write_text(tmp_path / "t.txt", "x")
+    assert (tmp_path / "t.txt").read_text() == "x"
