@@ -119,7 +119,7 @@ report:
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:
   torch_threads: 1
-  workers: 2
+  workers: 0               # worker processes per stage; 0 = one per core
   device: cpu
   progress: true
 

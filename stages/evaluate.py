@@ -66,7 +66,7 @@ def main() -> None:
                                 derive_seed(root, args.env, "eval-state-noise", split, start),
                                 params.runtime.torch_threads, params.runtime.progress))
             keys.append((split, chunk))
-    workers = min(params.runtime.workers, len(jobs))
+    workers = min(params.runtime.n_workers(), len(jobs))
     if workers > 1:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
             results = list(pool.map(run_eval_job, jobs))

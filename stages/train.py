@@ -35,7 +35,7 @@ def main() -> None:
     with stage_run(params.tracking.enabled, repo_root(), "train", f"train@{args.env}-{args.method}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"train": params.train, "method": method_cfg, "n_members": len(members)}))
-        result = train_parallel(job, params.runtime.workers)
+        result = train_parallel(job, params.runtime.n_workers())
         table = pd.DataFrame({
             "env": args.env, "method": args.method,
             "n_traj": [m.n_traj for m in members], "repetition": [m.repetition for m in members],

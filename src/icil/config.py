@@ -8,6 +8,7 @@ out-of-range value raises :class:`ConfigError` naming the key, before any work i
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, TypeVar
@@ -159,9 +160,13 @@ class RuntimeConfig:
     """Where to run. Never changes results, so no stage lists it as a DVC param."""
 
     torch_threads: int = bounded(1, ge=1)
-    workers: int = bounded(2, ge=1, doc="processes the members of a train/evaluate stage are split over")
+    workers: int = bounded(0, ge=0, doc="processes the members of a train/evaluate stage are split over; 0 = one per core")
     device: str = bounded("cpu", choices=("cpu",))
     progress: bool = True
+
+    def n_workers(self) -> int:
+        """``workers``, with 0 resolved to the number of cores."""
+        return self.workers or os.cpu_count() or 1
 
 
 @dataclass
