@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from icil.config import TrainConfig
+from icil.config import TrainConfig, parse_section
 from icil.data import demos as demo_io
 from icil.methods.base import TaskSpec
 from icil.methods.bc import BCConfig
+from icil.methods.registry import method_schema, registered_methods
 from icil.training import (
     Member,
     MemberData,
@@ -59,8 +60,11 @@ def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
             assert {bytes(x) for x in batch.obs[m, e].numpy()} <= own
 
 
-def test_worker_split_does_not_change_results(cartpole_demos: Path) -> None:
-    job = bc_job(cartpole_demos, MEMBERS)
+@pytest.mark.parametrize("name", registered_methods())
+def test_worker_split_does_not_change_results(name: str, cartpole_demos: Path) -> None:
+    base = bc_job(cartpole_demos, MEMBERS)
+    config = parse_section({}, method_schema(name, name), name)
+    job = TrainJob(**{**base.__dict__, "method": name, "method_config": config})
     single = train_members(job)
     split = train_parallel(job, workers=2)
     assert [m.seed for m in split.members] == [m.seed for m in MEMBERS]

@@ -20,11 +20,15 @@ IRM_SUFFIX = "_irm"
 
 
 def _irm_schema(base: str, base_schema: type) -> type:
-    return make_dataclass(
+    """``{<base>: <base config>, irm: IRMConfig}``, defined in this module so it pickles to workers."""
+    schema = make_dataclass(
         f"{base_schema.__name__}IRM",
         [(base, base_schema, field(default_factory=base_schema)),
          ("irm", IRMConfig, field(default_factory=IRMConfig))],
     )
+    schema.__module__ = __name__
+    globals()[schema.__name__] = schema
+    return schema
 
 
 IRM_SCHEMAS: dict[str, type] = {
