@@ -93,6 +93,27 @@ train:                      # appendix E.2, shared by every method
   log_every: 100
   on_nonfinite: error       # or mark_failed
 
+ebm:                        # stage `ebm`: energy model of the expert observations (appendix B)
+  hidden: [64, 64]
+  activation: relu
+  iterations: 1000
+  batch_size: 64            # N
+  learning_rate: 0.001
+  langevin_steps: 100       # K
+  step_size: 0.01           # alpha
+  noise_std: 0.01           # sigma
+  buffer_size: 10000
+  reinit_prob: 0.05
+  reg_weight: 1.0
+  grad_clip: 0.1            # per-member gradient-norm clip, as in the released code
+  scaling: standardise      # member's data statistics, so U(-1, 1) starts cover the data; or none
+  released_langevin_ascent: false   # released code: Langevin goes up the energy
+
+ebm_mimic:                  # the same for MIMIC-III (appendix B): K = 50, N = 128, lr 5e-4
+  langevin_steps: 50
+  batch_size: 128
+  learning_rate: 0.0005
+
 methods:
   bc: {}
   bc_irm:

@@ -33,7 +33,9 @@ from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
 from icil.methods.registry import method_schema, registered_methods
 from icil.seeding import member_seed
-from icil.training import Member, TrainJob, train_members
+from icil.config import EBMConfig
+from icil.ebm import EnergyModel, save_energy
+from icil.training import Member, TrainJob, train_members, train_parallel
 
 torch.set_num_threads(1)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -47,6 +49,8 @@ POOL_STRIDE = max(N_TRAJ)
 EPISODES_PER_ENV = REPETITIONS * POOL_STRIDE  # disjoint repetitions, as the demos/train stages use
 MAX_STEPS = 200
 DEFAULT_SAMPLE = 10
+RELEASED_ICIL_MEMBER_ITERATIONS_PER_S = 159.0
+"""The released implementation: 6.3 s per 1000 iterations of one member (2-core CPU, 1 thread)."""
 
 
 def _timed(job: TrainJob) -> tuple[float, np.ndarray]:
@@ -69,13 +73,19 @@ def _loop_seconds(job: TrainJob, iterations: int) -> tuple[float, float, np.ndar
     return loop, setup, loss
 
 
-def _bench(method: str, demos_path: Path, task: TaskSpec, members: list[Member], iterations: int,
-           sample: int) -> float:
-    """Print one method's timings; returns sequential / batched seconds."""
+def _job(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member],
+         iterations: int) -> TrainJob:
     config = method_schema(method, f"methods.{method}")()
     train = dataclasses.replace(TrainConfig(), iterations=iterations)
-    job = TrainJob(method, config, task, train, demos_path, members, POOL_STRIDE, ENV, progress=False,
-                   torch_threads=1)
+    return TrainJob(method, config, task, train, demos_path, members, POOL_STRIDE, ENV, progress=False,
+                    torch_threads=1, energy_path=energy_path)
+
+
+def _bench(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member],
+           iterations: int, sample: int) -> float:
+    """Print one method's timings; returns sequential / batched seconds."""
+    job = _job(method, demos_path, energy_path, task, members, iterations)
+    train = job.train
     n = len(members)
     # Warm-up (lazy torch initialisation, allocator, file cache); not timed.
     train_members(dataclasses.replace(job, train=dataclasses.replace(train, iterations=5)))
@@ -124,6 +134,60 @@ def _bench(method: str, demos_path: Path, task: TaskSpec, members: list[Member],
     return speedup
 
 
+def _gemm_gflops(size: int = 2048, repeats: int = 5) -> float:
+    """Single-precision GEMM throughput of one core (GFLOP/s), best of ``repeats``."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    best = min(_seconds(lambda: a @ b) for _ in range(repeats))
+    return 2 * size**3 / best / 1e9
+
+
+def _seconds(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def _icil_flops_per_member_iteration(job: TrainJob) -> float:
+    """Floating-point operations of one ICIL iteration of one member, counted from the layer shapes
+    (every matmul of the forward and backward passes; elementwise work is not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from icil.data import demos as demo_io
+    from icil.ebm import load_energy
+    from icil.methods.registry import build_method
+    from icil.training import MemberData, MinibatchSampler
+
+    members = job.members[:1]
+    method = build_method("icil", job.method_config, job.task, job.train, [m.seed for m in members])
+    method.set_energy_model(load_energy(job.energy_path, [m.seed for m in members]))
+    data = MemberData.from_demos(demo_io.load(job.demos_path), members, job.pool_stride)
+    batch = MinibatchSampler(data, members, job.train.batch_size // job.task.n_envs).sample()
+    with FlopCounterMode(display=False) as counter:
+        method.train_step(batch, 0)
+    return float(counter.get_total_flops())
+
+
+def _bench_icil(demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member], iterations: int,
+                workers: int) -> None:
+    """ICIL on the whole machine: all members batched, split over ``workers`` processes."""
+    job = _job("icil", demos_path, energy_path, task, members, iterations)
+    one = dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=1))
+    setup = _seconds(lambda: train_parallel(one, workers))
+    full = _seconds(lambda: train_parallel(job, workers))
+    loop = max(full - setup, 1e-9) * iterations / (iterations - 1)
+    rate = len(members) * iterations / loop
+    flops = _icil_flops_per_member_iteration(job)
+    peak = _gemm_gflops() * 1e9 * workers
+    print(f"[icil] {len(members)} members x {iterations} iterations over {workers} processes: {loop:.2f} s "
+          f"(process start-up and setup excluded: {setup:.2f} s measured by an iterations=1 call)")
+    print(f"[icil] {flops / 1e6:.2f} MFLOP per member-iteration (matmuls, forward + backward); "
+          f"GEMM peak {peak / 1e9:.1f} GFLOP/s ({workers} cores x one 2048^3 sgemm each)")
+    print(f"icil_member_iterations_per_s: {rate:.0f}")
+    print(f"icil_speedup_vs_released: {rate / RELEASED_ICIL_MEMBER_ITERATIONS_PER_S:.2f}")
+    print(f"icil_fraction_of_gemm_peak: {flops * rate / peak:.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=2000, help="training iterations per member (>= 2)")
@@ -131,6 +195,8 @@ def main() -> None:
                         help="members timed one by one; the sequential total is extrapolated from them "
                              "(50 times every member)")
     parser.add_argument("--methods", nargs="+", default=registered_methods(), choices=registered_methods())
+    parser.add_argument("--icil-iterations", type=int, default=1000, help="iterations of the whole-machine ICIL run")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes of the ICIL run")
     args = parser.parse_args()
     if args.iterations < 2:
         parser.error("--iterations must be >= 2 (one iteration is the setup measurement)")
@@ -150,7 +216,12 @@ def main() -> None:
               f"(<= {MAX_STEPS} steps), {len(demos.actions)} transitions, built in "
               f"{time.perf_counter() - start:.1f} s (not timed below)")
         task = TaskSpec(demos.obs_dim, task_info("CartPole-v1").n_actions, demos.n_envs)
-        speedups = {m: _bench(m, demos_path, task, members, args.iterations, args.sequential_sample)
+        energy_path = Path(tmp) / "energy.pt"  # untrained: timing only
+        energy = EnergyModel(demos.obs_dim, EBMConfig(), [m.seed for m in members])
+        save_energy(energy_path, ENV, members, EBMConfig(), demos.obs_dim, energy)
+        if "icil" in args.methods:
+            _bench_icil(demos_path, energy_path, task, members, args.icil_iterations, args.workers)
+        speedups = {m: _bench(m, demos_path, energy_path, task, members, args.iterations, args.sequential_sample)
                     for m in args.methods}
     if "bc" in speedups:
         print(f"speedup_vs_sequential: {speedups['bc']:.2f}")

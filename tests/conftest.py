@@ -19,6 +19,25 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")
+def cartpole_energy(cartpole_demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Tiny energy models for every member the engine and contract tests train (by seed)."""
+    from helpers import TEST_MEMBERS
+
+    from icil.config import EBMConfig
+    from icil.data import demos as demo_io
+    from icil.ebm import PCDTrainer, pooled_observations, save_energy
+    from icil.training import MemberData
+
+    cfg = EBMConfig(iterations=20, langevin_steps=5, buffer_size=200)
+    data, counts = pooled_observations(MemberData.from_demos(demo_io.load(cartpole_demos), TEST_MEMBERS, 3))
+    trainer = PCDTrainer(data, counts, cfg, [m.seed for m in TEST_MEMBERS])
+    trainer.train()
+    path = tmp_path_factory.mktemp("energy") / "model.pt"
+    save_energy(path, "cartpole", TEST_MEMBERS, cfg, data.shape[-1], trainer.model)
+    return path
+
+
+@pytest.fixture(scope="session")
 def cartpole_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small real demonstration file: a balancing controller in two spurious CartPole envs."""
     from helpers import scripted_cartpole_demos

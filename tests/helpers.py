@@ -10,6 +10,11 @@ import numpy as np
 from icil.config import SpuriousConfig
 from icil.data import demos as demo_io
 from icil.envs import spurious
+from icil.training import Member
+
+TEST_MEMBERS = [Member(1, 0, 11), Member(3, 0, 12), Member(2, 1, 13), Member(3, 1, 14),
+                Member(1, 0, 21), Member(2, 0, 22), Member(3, 1, 23)]
+"""Members the unit tests train; the `cartpole_energy` fixture has an energy model for each."""
 
 
 def scripted_cartpole_demos(path: Path, episodes_per_env: int = 6, max_steps: int = 60,

@@ -59,7 +59,8 @@ def test_stage_stops_before_any_work_and_names_the_key(tmp_path: Path) -> None:
     path = write_params(tmp_path, lambda d: d["train"].update(iterations="ten"))
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, str(REPO / "stages" / "train.py"), "--env", "cartpole", "--method", "bc",
-                           "--demos", str(tmp_path / "missing.npz"), "--out", str(out), "--params", str(path)],
+                           "--demos", str(tmp_path / "missing.npz"), "--ebm", str(tmp_path / "ebm"),
+                           "--out", str(out), "--params", str(path)],
                           capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode != 0
     assert "'train.iterations'" in proc.stderr

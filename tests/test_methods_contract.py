@@ -8,12 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from icil.config import IRMConfig, TrainConfig, parse_section
+import torch.nn.functional as F
+from helpers import TEST_MEMBERS
+
+from icil.config import EBMConfig, IRMConfig, TrainConfig, parse_section
+from icil.ebm import EnergyModel
 from icil.data import demos as demo_io
-from icil.methods.base import Batch, TaskSpec
+from icil.methods.base import Batch, Method, TaskSpec
 from icil.methods.irm import irmv1_objective
 from icil.methods.registry import build_method, method_schema, registered_methods
-from icil.training import Member, TrainJob, train_members
+from icil.training import Member, MemberData, TrainJob, load_method, train_members
 
 ITERS = 60
 ALL_METHODS = registered_methods()
@@ -23,20 +27,27 @@ def default_config(name: str):
     return parse_section({}, method_schema(name, f"methods.{name}"), f"methods.{name}")
 
 
-def job(name: str, demos_path: Path, members: list[Member], iterations: int = ITERS) -> TrainJob:
+def job(name: str, demos_path: Path, members: list[Member], energy: Path, iterations: int = ITERS) -> TrainJob:
     demos = demo_io.load(demos_path)
     task = TaskSpec(demos.obs_dim, 2, demos.n_envs)
     return TrainJob(name, default_config(name), task, TrainConfig(iterations=iterations, log_every=20),
-                    demos_path, members, pool_stride=3, env_name="cartpole", progress=False)
+                    demos_path, members, pool_stride=3, env_name="cartpole", progress=False, energy_path=energy)
 
 
-MEMBERS = [Member(1, 0, 11), Member(3, 0, 12), Member(2, 1, 13), Member(3, 1, 14)]
+def with_energy(method: Method) -> Method:
+    """Give a method that scores predictions an (untrained) energy model."""
+    if method.needs_energy_model:
+        method.set_energy_model(EnergyModel(method.task.obs_dim, EBMConfig(), method.seeds))
+    return method
+
+
+MEMBERS = TEST_MEMBERS[:4]
 
 
 @pytest.mark.parametrize("name", ALL_METHODS)
-def test_members_do_not_depend_on_their_batch(name: str, cartpole_demos: Path) -> None:
-    together = train_members(job(name, cartpole_demos, MEMBERS))
-    alone = [train_members(job(name, cartpole_demos, [m])) for m in (MEMBERS[0], MEMBERS[3])]
+def test_members_do_not_depend_on_their_batch(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
+    together = train_members(job(name, cartpole_demos, MEMBERS, cartpole_energy))
+    alone = [train_members(job(name, cartpole_demos, [m], cartpole_energy)) for m in (MEMBERS[0], MEMBERS[3])]
     for position, single in zip((0, 3), alone):
         for key, value in together.state_dict.items():
             torch.testing.assert_close(value[position], single.state_dict[key][0], rtol=1e-5, atol=1e-6)
@@ -45,26 +56,41 @@ def test_members_do_not_depend_on_their_batch(name: str, cartpole_demos: Path) -
 
 
 @pytest.mark.parametrize("name", ALL_METHODS)
-def test_training_is_deterministic(name: str, cartpole_demos: Path) -> None:
-    a = train_members(job(name, cartpole_demos, MEMBERS[:2]))
-    b = train_members(job(name, cartpole_demos, MEMBERS[:2]))
+def test_training_is_deterministic(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
+    a = train_members(job(name, cartpole_demos, MEMBERS[:2], cartpole_energy))
+    b = train_members(job(name, cartpole_demos, MEMBERS[:2], cartpole_energy))
     for key in a.state_dict:
         assert torch.equal(a.state_dict[key], b.state_dict[key])
     assert all(np.array_equal(a.history[k], b.history[k]) for k in a.history)
 
 
+def policy_cross_entropy(method: Method, data: MemberData) -> torch.Tensor:
+    """Each member's cross entropy [M] on its own demonstrations."""
+    with torch.no_grad():
+        m, e, n, d = data.obs.shape
+        logits = method.policy_logits(data.obs.reshape(m, e * n, d))
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), data.actions.reshape(-1), reduction="none")
+        valid = (torch.arange(n).reshape(1, 1, n) < data.counts.unsqueeze(-1)).reshape(m, -1)
+        return (ce.reshape(m, -1) * valid).sum(1) / valid.sum(1)
+
+
 @pytest.mark.parametrize("name", ALL_METHODS)
-def test_training_reduces_the_imitation_loss(name: str, cartpole_demos: Path) -> None:
-    result = train_members(job(name, cartpole_demos, MEMBERS, iterations=300))
-    risks = sum(result.history[k] for k in result.history if k.startswith("risk_env"))
-    assert np.all(risks[-1] < 0.6 * risks[0])
+def test_training_imitates_the_expert(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
+    """The policy's cross entropy on the member's own demonstrations falls well below its start."""
+    spec = job(name, cartpole_demos, MEMBERS, cartpole_energy, iterations=300)
+    result = train_members(spec)
+    data = MemberData.from_demos(demo_io.load(cartpole_demos), MEMBERS, 3)
+    seeds = [m.seed for m in MEMBERS]
+    untrained = with_energy(build_method(name, spec.method_config, spec.task, spec.train, seeds))
+    trained = load_method(name, spec.method_config, spec.task, spec.train, MEMBERS, result.state_dict)
+    assert torch.all(policy_cross_entropy(trained, data) < 0.6 * policy_cross_entropy(untrained, data))
     assert result.state_dict and all(v.shape[0] == len(MEMBERS) for v in result.state_dict.values())
 
 
 @pytest.mark.parametrize("name", ALL_METHODS)
 def test_policy_logits_shape_and_every_parameter_learns(name: str) -> None:
     task = TaskSpec(obs_dim=7, n_actions=3, n_envs=2)
-    method = build_method(name, default_config(name), task, TrainConfig(), [1, 2, 3])
+    method = with_energy(build_method(name, default_config(name), task, TrainConfig(), [1, 2, 3]))
     obs = torch.randn(3, 2, 8, 7)
     batch = Batch(obs, torch.randint(0, 3, (3, 2, 8)), torch.randn(3, 2, 8, 7))
     assert method.policy_logits(obs.reshape(3, 16, 7)).shape == (3, 16, 3)
@@ -117,10 +143,10 @@ def test_irmv1_penalty_is_the_squared_gradient_at_unit_scale() -> None:
 
 def test_irm_with_zero_penalty_equals_bc(cartpole_demos: Path) -> None:
     """bc_irm with lambda = 0 throughout is BC (the same gradient up to rounding)."""
-    bc = train_members(job("bc", cartpole_demos, MEMBERS[:2]))
+    bc = train_members(job("bc", cartpole_demos, MEMBERS[:2], None))
     cfg = default_config("bc_irm")
     cfg.irm = IRMConfig(penalty_weight=0.0, anneal_iters=0, anneal_weight=0.0)
-    irm_job = job("bc_irm", cartpole_demos, MEMBERS[:2])
+    irm_job = job("bc_irm", cartpole_demos, MEMBERS[:2], None)
     irm = train_members(TrainJob(**{**irm_job.__dict__, "method_config": cfg}))
     for key, value in bc.state_dict.items():
         torch.testing.assert_close(value, irm.state_dict[key], rtol=1e-4, atol=1e-5)

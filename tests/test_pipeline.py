@@ -28,12 +28,17 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
     root, output = repo
     params = OmegaConf.load(root / "params.yaml")
-    envs, methods = list(params.grid.envs), list(params.grid.methods)
-    expected = ({f"experts@{e}" for e in envs} | {f"demos@{e}" for e in envs}
-                | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods} | {"report"})
+    envs, methods, studies = list(params.grid.envs), list(params.grid.methods), params.studies
+    expected = ({f"{s}@{e}" for s in ("experts", "demos", "ebm") for e in envs}
+                | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods}
+                | {f"ablation_{s}@{m}" for s in ("train", "evaluate") for m in studies.ablation_methods}
+                | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
+                | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
+                   for m in studies.noise_methods}
+                | {"report"})
     assert ran_stages(output) == expected
-    for name in ("figure3_scaled_test_return.png", "figure6_train_vs_test.png", "table3.md", "summary.md",
-                 "metrics.json"):
+    for name in ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
+                 "figure7_noise_size.png", "table3.md", "summary.md", "ebm_diagnostics.md", "metrics.json"):
         assert (root / "reports" / name).stat().st_size > 100
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     members = len(params.grid.n_traj) * params.grid.repetitions
@@ -49,9 +54,9 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
     runs = client.search_runs([exp.experiment_id], max_results=1000)
     parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
-    assert {r.data.tags["dvc.stage"] for r in parents} == {f"train@{e}-{m}" for e in ("acrobot", "cartpole")
-                                                             for m in ("bc", "bc_irm")}
-    assert len(children) == 4 * 4
+    grid = {f"train@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm", "icil")}
+    assert grid <= {r.data.tags["dvc.stage"] for r in parents}
+    assert len([r for r in children if r.data.tags["dvc.stage"] in grid]) == 6 * 4
     child = children[0]
     assert {"env", "method", "n_traj", "seed", "git.commit"} <= set(child.data.tags)
     curve = client.get_metric_history(child.info.run_id, "loss")
@@ -65,7 +70,9 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     params = root / "params.yaml"
     params.write_text(params.read_text().replace("test_episodes: 6", "test_episodes: 4"))
     changed = ran_stages(dvc("repro", cwd=root))
-    assert changed == {f"evaluate@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm")} | {"report"}
+    assert changed == ({f"evaluate@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm", "icil")}
+                       | {"ablation_evaluate@icil_no_inv", "noise_evaluate@3-bc", "noise_evaluate@3-icil",
+                          "noise_evaluate@6-bc", "noise_evaluate@6-icil", "report"})
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     assert set(table[table.split == "test"].n_episodes) == {4}
     # a runtime-only setting changes no result, so nothing re-runs

@@ -29,7 +29,7 @@ def test_corrupt_demonstrations_are_named(tmp_path: Path) -> None:
     bad = tmp_path / "corrupt.npz"
     bad.write_bytes(b"PK\x03\x04 definitely not a zip")
     proc = run_stage("train", "--env", "cartpole", "--method", "bc", "--demos", str(bad),
-                     "--out", str(tmp_path / "out"), cwd=tmp_path)
+                     "--ebm", str(tmp_path / "ebm"), "--out", str(tmp_path / "out"), cwd=tmp_path)
     assert proc.returncode != 0 and str(bad) in proc.stderr
     assert not (tmp_path / "out").exists()
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import TEST_MEMBERS
 
 from icil.config import TrainConfig, parse_section
 from icil.data import demos as demo_io
@@ -26,7 +27,7 @@ from icil.training import (
     train_parallel,
 )
 
-MEMBERS = [Member(1, 0, 21), Member(2, 0, 22), Member(3, 1, 23)]
+MEMBERS = TEST_MEMBERS[4:]
 
 
 def bc_job(demos_path: Path, members: list[Member], **train) -> TrainJob:
@@ -61,10 +62,10 @@ def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
 
 
 @pytest.mark.parametrize("name", registered_methods())
-def test_worker_split_does_not_change_results(name: str, cartpole_demos: Path) -> None:
+def test_worker_split_does_not_change_results(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
     base = bc_job(cartpole_demos, MEMBERS)
     config = parse_section({}, method_schema(name, name), name)
-    job = TrainJob(**{**base.__dict__, "method": name, "method_config": config})
+    job = TrainJob(**{**base.__dict__, "method": name, "method_config": config, "energy_path": cartpole_energy})
     single = train_members(job)
     split = train_parallel(job, workers=2)
     assert [m.seed for m in split.members] == [m.seed for m in MEMBERS]

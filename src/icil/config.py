@@ -134,6 +134,26 @@ class IRMConfig:
 
 
 @dataclass
+class EBMConfig:
+    """Stage `ebm`, appendix B / Algorithm 1 (control tasks; `ebm_mimic` holds MIMIC's values)."""
+
+    hidden: list[int] = bounded([64, 64])
+    activation: str = bounded("relu", choices=("relu", "elu", "tanh"))
+    iterations: int = bounded(1000, ge=1)
+    batch_size: int = bounded(64, ge=1, doc="N: positives and negatives per iteration")
+    learning_rate: float = bounded(1e-3, gt=0.0)
+    langevin_steps: int = bounded(100, ge=1, doc="K")
+    step_size: float = bounded(0.01, gt=0.0, doc="alpha")
+    noise_std: float = bounded(0.01, ge=0.0, doc="sigma: standard deviation of the Langevin noise")
+    buffer_size: int = bounded(10_000, ge=1)
+    reinit_prob: float = bounded(0.05, ge=0.0, le=1.0, doc="probability a negative starts from U(-1, 1)")
+    reg_weight: float = bounded(1.0, ge=0.0)
+    grad_clip: float = bounded(0.1, ge=0.0, doc="per-member gradient-norm clip (released code: 0.1); 0 = off")
+    scaling: str = bounded("standardise", choices=("standardise", "none"))
+    released_langevin_ascent: bool = bounded(False, doc="released code: Langevin steps go *up* the energy")
+
+
+@dataclass
 class EvaluateConfig:
     """Stage `evaluate`: rollouts of every member."""
 
@@ -153,6 +173,19 @@ class ReportConfig:
     seed: int = 0
     figure6_env: str = "cartpole"
     figure6_methods: list[str] = bounded(["bc", "bc_irm", "icil"])
+
+
+@dataclass
+class StudiesConfig:
+    """Appendix F: the ablation (Figure 5) and noise-size (Figure 7) studies."""
+
+    ablation_env: str = "cartpole"
+    ablation_methods: list[str] = bounded([],
+                                          doc="variants trained beside the grid's methods (Figure 5 adds icil and bc)")
+    noise_env: str = "cartpole"
+    noise_n_traj: int = bounded(5, ge=1)
+    noise_sizes: list[int] = bounded([3, 6, 9, 12], doc="numbers of noise variables (Figure 7)")
+    noise_methods: list[str] = bounded([], doc="methods of Figure 7 (the paper: ICIL, BC, EDM)")
 
 
 @dataclass
@@ -226,12 +259,15 @@ def parse_section(raw: Any, schema: type[T], path: str) -> T:
     return obj  # type: ignore[return-value]
 
 
-def read_params(path: Path) -> dict[str, Any]:
-    """The whole params file as plain containers (interpolations resolved)."""
+def read_params(path: Path, overrides: list[str] | None = None) -> dict[str, Any]:
+    """The whole params file as plain containers (interpolations resolved), with dotlist
+    ``overrides`` such as ``spurious.n_noise=9`` applied on top."""
     if not path.exists():
         raise ConfigError(f"params file not found: {path}")
     try:
         cfg = OmegaConf.load(path)
+        if overrides:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
         data = OmegaConf.to_container(cfg, resolve=True)
     except Exception as err:  # yaml or interpolation errors
         raise ConfigError(f"cannot read params file {path}: {err}") from None
@@ -246,14 +282,20 @@ SECTIONS: dict[str, type] = {
     "experts": ExpertsConfig,
     "demos": DemosConfig,
     "train": TrainConfig,
+    "ebm": EBMConfig,
+    "ebm_mimic": EBMConfig,
     "evaluate": EvaluateConfig,
     "report": ReportConfig,
+    "studies": StudiesConfig,
     "runtime": RuntimeConfig,
     "tracking": TrackingConfig,
 }
 """Top-level sections with a fixed schema; `envs` and `methods` are keyed by name."""
 
 FREE_SECTIONS = ("envs", "methods")
+VARIANT_KEY = "variant_of"
+"""A methods entry with ``variant_of: <registered method>`` is that method with other settings
+(an ablation): ``icil_no_inv: {<<: *icil, variant_of: icil, w_inv: 0.0}``."""
 
 
 @dataclass(frozen=True)
@@ -266,16 +308,25 @@ class Params:
     experts: ExpertsConfig
     demos: DemosConfig
     train: TrainConfig
+    ebm: EBMConfig
+    ebm_mimic: EBMConfig
     methods: dict[str, Any]
     evaluate: EvaluateConfig
     report: ReportConfig
+    studies: StudiesConfig
     runtime: RuntimeConfig
     tracking: TrackingConfig
+    method_kinds: dict[str, str] = field(default_factory=dict)
 
     def env(self, name: str) -> EnvConfig:
         if name not in self.envs:
             raise ConfigError(f"params.yaml key 'envs.{name}': unknown environment (have {sorted(self.envs)})")
         return self.envs[name]
+
+    def method_kind(self, name: str) -> str:
+        """The registered method behind entry ``name`` (itself, or its ``variant_of``)."""
+        self.method(name)
+        return self.method_kinds.get(name, name)
 
     def method(self, name: str) -> Any:
         if name not in self.methods:
@@ -283,21 +334,24 @@ class Params:
         return self.methods[name]
 
 
-def load_params(path: Path | str = "params.yaml") -> Params:
+def load_params(path: Path | str = "params.yaml", overrides: list[str] | None = None) -> Params:
     """Read and validate the whole params file (every section, so a typo anywhere stops early)."""
     from icil.methods.registry import method_schema
 
     path = Path(path)
-    data = read_params(path)
+    data = read_params(path, overrides)
     unknown = sorted(set(data) - set(SECTIONS) - set(FREE_SECTIONS))
     if unknown:
         raise ConfigError(f"params.yaml key '{unknown[0]}': unknown section "
                           f"(known: {sorted([*SECTIONS, *FREE_SECTIONS])})")
     parsed = {name: parse_section(data.get(name), schema, name) for name, schema in SECTIONS.items()}
     envs = {k: parse_section(v, EnvConfig, f"envs.{k}") for k, v in (data.get("envs") or {}).items()}
-    methods = {k: parse_section(v, method_schema(k, f"methods.{k}"), f"methods.{k}")
-               for k, v in (data.get("methods") or {}).items()}
-    params = Params(envs=envs, methods=methods, **parsed)
+    methods, kinds = {}, {}
+    for name, raw in (data.get("methods") or {}).items():
+        section = dict(raw or {})
+        kinds[name] = str(section.pop(VARIANT_KEY, name))
+        methods[name] = parse_section(section, method_schema(kinds[name], f"methods.{name}"), f"methods.{name}")
+    params = Params(envs=envs, methods=methods, method_kinds=kinds, **parsed)
     _cross_check(params)
     return params
 
@@ -311,6 +365,10 @@ def _cross_check(p: Params) -> None:
     for i, method in enumerate(p.grid.methods):
         if method not in p.methods:
             raise ConfigError(f"params.yaml key 'grid.methods[{i}]': {method!r} has no section under 'methods'")
+    for key in ("ablation_methods", "noise_methods"):
+        for i, method in enumerate(getattr(p.studies, key)):
+            if method not in p.methods:
+                raise ConfigError(f"params.yaml key 'studies.{key}[{i}]': {method!r} has no section under 'methods'")
     for i, n in enumerate(p.grid.n_traj):
         if n < 1:
             raise ConfigError(f"params.yaml key 'grid.n_traj[{i}]': must be >= 1, got {n}")

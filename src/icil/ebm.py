@@ -13,34 +13,20 @@ the released code's raw-input model.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
-from icil.config import bounded
+from icil.config import EBMConfig
 from icil.methods.base import adam
 from icil.nn.batched import BatchedMLP, member_generators
 from icil.seeding import derive_seed
 
-
-@dataclass
-class EBMConfig:
-    """Algorithm 1's settings (control tasks by default; MIMIC has its own section)."""
-
-    hidden: list[int] = bounded([64, 64])
-    activation: str = bounded("relu", choices=("relu", "elu", "tanh"))
-    iterations: int = bounded(1000, ge=1)
-    batch_size: int = bounded(64, ge=1, doc="N: positives and negatives per iteration")
-    learning_rate: float = bounded(1e-3, gt=0.0)
-    langevin_steps: int = bounded(100, ge=1, doc="K")
-    step_size: float = bounded(0.01, gt=0.0, doc="alpha")
-    noise_std: float = bounded(0.01, ge=0.0, doc="sigma: standard deviation of the Langevin noise")
-    buffer_size: int = bounded(10_000, ge=1)
-    reinit_prob: float = bounded(0.05, ge=0.0, le=1.0, doc="probability a negative starts from U(-1, 1)")
-    reg_weight: float = bounded(1.0, ge=0.0)
-    grad_clip: float = bounded(0.1, ge=0.0, doc="per-member gradient-norm clip (released code: 0.1); 0 = off")
-    scaling: str = bounded("standardise", choices=("standardise", "none"))
-    released_langevin_ascent: bool = bounded(False, doc="released code: Langevin steps go *up* the energy")
+if TYPE_CHECKING:
+    from icil.training import MemberData
 
 
 class EnergyModel(torch.nn.Module):
@@ -159,3 +145,57 @@ class PCDTrainer:
     def train(self, progress=None) -> EBMHistory:
         rows = [self.step() for _ in (progress or range(self.cfg.iterations))]
         return EBMHistory(*(torch.stack([r[i] for r in rows]) for i in range(3)))
+
+
+ENERGY_VERSION = 1
+
+
+def pooled_observations(data: MemberData) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each member's observations of every training environment, pooled: ([M, Nmax, D], counts [M])."""
+    m = data.obs.shape[0]
+    rows = [torch.cat([data.obs[i, e, : data.counts[i, e]] for e in range(data.obs.shape[1])]) for i in range(m)]
+    counts = torch.tensor([len(r) for r in rows])
+    pooled = torch.zeros(m, int(counts.max()), data.obs.shape[-1])
+    for i, r in enumerate(rows):
+        pooled[i, : len(r)] = r
+    return pooled, counts
+
+
+@torch.no_grad()
+def diagnostics(trainer: PCDTrainer, n_random: int = 1000) -> dict[str, list[float]]:
+    """Mean energy per member of its expert observations, of U(-1, 1) draws in the model's input
+    space (where the sampler starts), and of the final buffer samples."""
+    model = trainer.model
+    m, _, d = trainer.data.shape
+    mask = torch.arange(trainer.data.shape[1]).reshape(1, -1) < trainer.counts.reshape(-1, 1)
+    e_data = (model(trainer.data) * mask).sum(1) / trainer.counts
+    gen = torch.Generator().manual_seed(0)
+    e_random = model.energy_scaled(torch.rand(m, n_random, d, generator=gen) * 2 - 1).mean(1)
+    e_samples = model.energy_scaled(trainer.buffer).mean(1)
+    return {"expert": e_data.tolist(), "random": e_random.tolist(), "samples": e_samples.tolist(),
+            "expert_below_random": (e_data < e_random).tolist()}
+
+
+def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_dim: int, model: EnergyModel) -> None:
+    torch.save({"format_version": ENERGY_VERSION, "env": env, "obs_dim": obs_dim, "config": dataclasses.asdict(cfg),
+                "members": [m.__dict__ for m in members], "state_dict": model.state_dict()}, path)
+
+
+def load_energy(path: Path, seeds: list[int]) -> EnergyModel:
+    """The frozen energy models of the members with ``seeds`` (in that order) from an ebm checkpoint."""
+    if not path.exists():
+        raise FileNotFoundError(f"energy model not found: {path} (run `dvc repro ebm`)")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for corrupt archives
+        raise ValueError(f"cannot read energy model {path}: {err}") from None
+    if not isinstance(raw, dict) or raw.get("format_version") != ENERGY_VERSION:
+        raise ValueError(f"{path} is not a version-{ENERGY_VERSION} energy model")
+    saved = [m["seed"] for m in raw["members"]]
+    missing = sorted(set(seeds) - set(saved))
+    if missing:
+        raise ValueError(f"energy model {path} has no member with seed {missing[0]} (re-run `dvc repro ebm`)")
+    index = torch.tensor([saved.index(s) for s in seeds])
+    model = EnergyModel(raw["obs_dim"], EBMConfig(**raw["config"]), seeds)
+    model.load_state_dict({k: v.index_select(0, index) for k, v in raw["state_dict"].items()})
+    return model.eval()

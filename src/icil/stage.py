@@ -48,13 +48,16 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None) -> 
     for flag in flags:
         parser.add_argument(f"--{flag}", required=True)
     parser.add_argument("--params", default="params.yaml", help="the params file (default: params.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a params key for this run (a study's axis), e.g. spurious.n_noise=9")
     return parser.parse_args(argv)
 
 
-def setup(params_path: str) -> Params:
-    """Validate the params file and apply the runtime settings; exit with the key on a bad value."""
+def setup(params_path: str, overrides: list[str] | None = None) -> Params:
+    """Validate the params file (with ``overrides``) and apply the runtime settings; exit naming
+    the key on a bad value."""
     try:
-        params = load_params(params_path)
+        params = load_params(params_path, overrides)
     except ConfigError as err:
         raise SystemExit(f"error: {err}") from None
     torch.set_num_threads(params.runtime.torch_threads)

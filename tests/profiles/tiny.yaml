@@ -1,7 +1,7 @@
 # Overrides merged onto params.yaml for the end-to-end tests: every stage, tiny budgets.
 grid:
   envs: [acrobot, cartpole]
-  methods: [bc, bc_irm]
+  methods: [bc, bc_irm, icil]
   n_traj: [1, 2]
   repetitions: 2
 experts:
@@ -12,6 +12,10 @@ experts:
     cartpole: {max_timesteps: 600, eval_every: 600, eval_episodes: 2, hyperparams: {learning_starts: 100, train_freq: 64, gradient_steps: 8}}
 demos:
   trajectories_per_env: 4
+ebm:
+  iterations: 20
+  langevin_steps: 5
+  buffer_size: 200
 train:
   iterations: 200
   log_every: 50
@@ -22,6 +26,10 @@ evaluate:
   train_episodes: 4
 report:
   n_boot: 100
+studies:
+  ablation_methods: [icil_no_inv]
+  noise_n_traj: 1
+  noise_sizes: [3, 6]
 runtime:
   workers: 1
   progress: false

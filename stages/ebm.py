@@ -1,0 +1,66 @@
+"""Stage `ebm`: the energy model of every member's expert observations (appendix B, Algorithm 1)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from icil.data import demos as demo_io
+from icil.ebm import PCDTrainer, diagnostics, pooled_observations, save_energy
+from icil.seeding import member_seed
+from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
+from icil.tracking import ChildRun, flatten, stage_run
+from icil.training import Member, MemberData
+
+
+def main() -> None:
+    args = parse_args("Fit the energy model of every member's demonstrations.", "env", "demos", "out")
+    params = setup(args.params, args.set)
+    torch.set_flush_denormal(True)
+    cfg = params.ebm
+    try:
+        demos = demo_io.load(Path(args.demos))
+    except demo_io.DemoFormatError as err:
+        raise SystemExit(f"error: {err}") from None
+    grid = params.grid
+    members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
+               for r in range(grid.repetitions)]
+    stride = params.demos.trajectories_per_env // grid.repetitions
+    data, counts = pooled_observations(MemberData.from_demos(demos, members, stride))
+    tags = {"env": args.env}
+    with stage_run(params.tracking.enabled, repo_root(), "ebm", f"ebm@{args.env}", tags,
+                   params.tracking.experiment_prefix) as tracker:
+        tracker.log_params(flatten({"ebm": cfg, "n_members": len(members)}))
+        trainer = PCDTrainer(data, counts, cfg, [m.seed for m in members])
+        bar = tqdm(range(cfg.iterations), desc=f"ebm {args.env} [{len(members)} members]",
+                   disable=not params.runtime.progress, mininterval=2.0)
+        history = trainer.train(bar)
+        diag = diagnostics(trainer)
+        summary = {k: float(np.mean(v)) for k, v in diag.items()}
+        with atomic_dir(Path(args.out)) as tmp:
+            save_energy(tmp / "model.pt", args.env, members, cfg, demos.obs_dim, trainer.model)
+            write_json(tmp / "diagnostics.json", {"env": args.env, "summary": summary,
+                                                  "members": [{**m.__dict__, **{k: v[i] for k, v in diag.items()}}
+                                                              for i, m in enumerate(members)]})
+        tracker.log_metrics({f"energy_{k}": v for k, v in summary.items()})
+        steps = np.arange(1, cfg.iterations + 1)
+        tracker.log_children([
+            ChildRun(f"ebm-{args.env}-n{m.n_traj}-r{m.repetition}",
+                     {**tags, "n_traj": str(m.n_traj), "repetition": str(m.repetition), "seed": str(m.seed)},
+                     {"n_traj": m.n_traj, "repetition": m.repetition, "seed": m.seed},
+                     {f"energy_{k}": float(v[i]) for k, v in diag.items()},
+                     {"loss": (steps[::10], history.loss[::10, i].numpy()),
+                      "energy_pos": (steps[::10], history.energy_pos[::10, i].numpy()),
+                      "energy_neg": (steps[::10], history.energy_neg[::10, i].numpy())})
+            for i, m in enumerate(members)])
+        tracker.log_artifact(Path(args.out) / "diagnostics.json")
+    print(f"ebm {args.env}: mean energy expert {summary['expert']:.3f}, random {summary['random']:.3f}, "
+          f"samples {summary['samples']:.3f}; expert below random for "
+          f"{sum(diag['expert_below_random'])}/{len(members)} members")
+
+
+if __name__ == "__main__":
+    main()

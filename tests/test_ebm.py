@@ -1,0 +1,73 @@
+"""The member-batched energy model (appendix B): independence, determinism, and that it works."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from icil.config import EBMConfig
+from icil.data import demos as demo_io
+from icil.ebm import PCDTrainer, diagnostics, load_energy, pooled_observations, save_energy
+from icil.training import Member, MemberData
+
+MEMBERS = [Member(1, 0, 31), Member(3, 0, 32), Member(2, 1, 33)]
+CFG = EBMConfig(iterations=40, langevin_steps=20, buffer_size=500)
+
+
+def member_data(demos_path: Path, members: list[Member]) -> tuple[torch.Tensor, torch.Tensor]:
+    return pooled_observations(MemberData.from_demos(demo_io.load(demos_path), members, pool_stride=3))
+
+
+def trained(demos_path: Path, members: list[Member], cfg: EBMConfig = CFG) -> PCDTrainer:
+    data, counts = member_data(demos_path, members)
+    trainer = PCDTrainer(data, counts, cfg, [m.seed for m in members])
+    trainer.train()
+    return trainer
+
+
+def test_members_do_not_depend_on_their_batch(cartpole_demos: Path) -> None:
+    together = trained(cartpole_demos, MEMBERS).model.state_dict()
+    alone = trained(cartpole_demos, MEMBERS[2:]).model.state_dict()
+    for key, value in together.items():
+        torch.testing.assert_close(value[2], alone[key][0], rtol=1e-5, atol=1e-6)
+
+
+def test_training_is_deterministic(cartpole_demos: Path) -> None:
+    a = trained(cartpole_demos, MEMBERS[:2]).model.state_dict()
+    b = trained(cartpole_demos, MEMBERS[:2]).model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_expert_observations_get_lower_energy_than_random(cartpole_demos: Path) -> None:
+    trainer = trained(cartpole_demos, MEMBERS, EBMConfig(iterations=150, langevin_steps=20, buffer_size=500))
+    diag = diagnostics(trainer)
+    assert all(diag["expert_below_random"])
+    assert all(e < r for e, r in zip(diag["expert"], diag["random"]))
+
+
+@pytest.mark.parametrize("ascent", [False, True])
+def test_langevin_direction(cartpole_demos: Path, ascent: bool) -> None:
+    trainer = trained(cartpole_demos, MEMBERS[:1], EBMConfig(iterations=100, langevin_steps=20, buffer_size=500,
+                                                              released_langevin_ascent=ascent))
+    start = torch.rand(1, 256, trainer.data.shape[-1]) * 2 - 1
+    end = trainer.sample(start, torch.zeros(trainer.cfg.langevin_steps, 1, 256, trainer.data.shape[-1]))
+    with torch.no_grad():
+        before, after = trainer.model.energy_scaled(start).mean(), trainer.model.energy_scaled(end).mean()
+    assert (after > before) if ascent else (after < before)
+
+
+def test_checkpoint_selects_members_by_seed(cartpole_demos: Path, tmp_path: Path) -> None:
+    trainer = trained(cartpole_demos, MEMBERS)
+    path = tmp_path / "model.pt"
+    save_energy(path, "cartpole", MEMBERS, CFG, trainer.data.shape[-1], trainer.model)
+    picked = load_energy(path, [33, 31])
+    x = torch.randn(2, 5, trainer.data.shape[-1])
+    with torch.no_grad():
+        full = trainer.model(torch.stack([x[1], torch.zeros_like(x[0]), x[0]]))
+        torch.testing.assert_close(picked(x), torch.stack([full[2], full[0]]))
+    with pytest.raises(ValueError, match="seed 99"):
+        load_energy(path, [99])
+    with pytest.raises(FileNotFoundError, match="nowhere.pt"):
+        load_energy(tmp_path / "nowhere.pt", [31])
