@@ -1,6 +1,7 @@
-# The pipeline. Matrix axes come from params.yaml (grid.envs x grid.methods); each stage lists
-# exactly the params keys it reads, so a change re-runs only what depends on it. `runtime` and
-# `tracking` are read by every stage but never listed: they choose where to run, not results.
+# The pipeline. Matrix axes come from params.yaml (grid.envs x grid.methods, and the studies'
+# axes); each stage lists exactly the params keys it reads, so a change re-runs only what depends
+# on it. `runtime` and `tracking` are read by every stage but never listed: they choose where to
+# run, not results. A study stage runs the same script with `--set key=value` for its axis.
 stages:
   experts:
     matrix:
@@ -43,20 +44,42 @@ stages:
     outs:
       - data/demos/${item.env}.npz
 
+  ebm:
+    matrix:
+      env: ${grid.envs}
+    cmd: python stages/ebm.py --env ${item.env} --demos data/demos/${item.env}.npz --out runs/ebm/${item.env}
+    deps:
+      - stages/ebm.py
+      - src/icil/ebm.py
+      - src/icil/nn
+      - src/icil/seeding.py
+      - data/demos/${item.env}.npz
+    params:
+      - ebm
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+    outs:
+      - runs/ebm/${item.env}
+
   train:
     matrix:
       env: ${grid.envs}
       method: ${grid.methods}
-    cmd: python stages/train.py --env ${item.env} --method ${item.method} --demos data/demos/${item.env}.npz --out runs/train/${item.env}/${item.method}
+    cmd: >-
+      python stages/train.py --env ${item.env} --method ${item.method} --demos data/demos/${item.env}.npz
+      --ebm runs/ebm/${item.env} --out runs/train/${item.env}/${item.method}
     deps:
       - stages/train.py
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/ebm.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - data/demos/${item.env}.npz
-    params:
+      - runs/ebm/${item.env}
+    params: &train_params
       - grid.n_traj
       - grid.repetitions
       - grid.seed
@@ -69,7 +92,9 @@ stages:
     matrix:
       env: ${grid.envs}
       method: ${grid.methods}
-    cmd: python stages/evaluate.py --env ${item.env} --method ${item.method} --model runs/train/${item.env}/${item.method} --experts data/experts/${item.env} --out runs/eval/${item.env}/${item.method}.csv
+    cmd: >-
+      python stages/evaluate.py --env ${item.env} --method ${item.method} --model runs/train/${item.env}/${item.method}
+      --experts data/experts/${item.env} --out runs/eval/${item.env}/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
@@ -86,29 +111,181 @@ stages:
       - evaluate
       - grid.seed
       - experts.random_baseline
+      - methods.${item.method}
     outs:
       - runs/eval/${item.env}/${item.method}.csv
 
+  # Figure 5: ICIL's ablation variants (methods entries with `variant_of: icil`) on one task.
+  ablation_train:
+    matrix:
+      method: ${studies.ablation_methods}
+    cmd: >-
+      python stages/train.py --env ${studies.ablation_env} --method ${item.method}
+      --demos data/demos/${studies.ablation_env}.npz --ebm runs/ebm/${studies.ablation_env}
+      --out runs/train/${studies.ablation_env}/${item.method}
+    deps:
+      - stages/train.py
+      - src/icil/training.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/ebm.py
+      - src/icil/seeding.py
+      - src/icil/data/demos.py
+      - data/demos/${studies.ablation_env}.npz
+      - runs/ebm/${studies.ablation_env}
+    params: *train_params
+    outs:
+      - runs/train/${studies.ablation_env}/${item.method}
+
+  ablation_evaluate:
+    matrix:
+      method: ${studies.ablation_methods}
+    cmd: >-
+      python stages/evaluate.py --env ${studies.ablation_env} --method ${item.method}
+      --model runs/train/${studies.ablation_env}/${item.method} --experts data/experts/${studies.ablation_env}
+      --out runs/eval/${studies.ablation_env}/${item.method}.csv
+    deps:
+      - stages/evaluate.py
+      - src/icil/evaluation.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/seeding.py
+      - runs/train/${studies.ablation_env}/${item.method}
+      - data/experts/${studies.ablation_env}
+    params:
+      - envs.${studies.ablation_env}
+      - spurious
+      - evaluate
+      - grid.seed
+      - experts.random_baseline
+      - methods.${item.method}
+    outs:
+      - runs/eval/${studies.ablation_env}/${item.method}.csv
+
+  # Figure 7: the number of noise variables, at one N_traj, on one task.
+  noise_demos:
+    matrix:
+      n_noise: ${studies.noise_sizes}
+    cmd: >-
+      python stages/demos.py --env ${studies.noise_env} --experts data/experts/${studies.noise_env}
+      --set spurious.n_noise=${item.n_noise} --out runs/noise/${item.n_noise}/demos.npz
+    deps:
+      - stages/demos.py
+      - src/icil/data/collect.py
+      - src/icil/data/demos.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/seeding.py
+      - data/experts/${studies.noise_env}
+    params:
+      - envs.${studies.noise_env}
+      - spurious
+      - demos
+      - grid.seed
+    outs:
+      - runs/noise/${item.n_noise}/demos.npz
+
+  noise_ebm:
+    matrix:
+      n_noise: ${studies.noise_sizes}
+    cmd: >-
+      python stages/ebm.py --env ${studies.noise_env} --demos runs/noise/${item.n_noise}/demos.npz
+      --set 'grid.n_traj=[${studies.noise_n_traj}]' --out runs/noise/${item.n_noise}/ebm
+    deps:
+      - stages/ebm.py
+      - src/icil/ebm.py
+      - src/icil/nn
+      - src/icil/seeding.py
+      - runs/noise/${item.n_noise}/demos.npz
+    params:
+      - ebm
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+    outs:
+      - runs/noise/${item.n_noise}/ebm
+
+  noise_train:
+    matrix:
+      n_noise: ${studies.noise_sizes}
+      method: ${studies.noise_methods}
+    cmd: >-
+      python stages/train.py --env ${studies.noise_env} --method ${item.method}
+      --demos runs/noise/${item.n_noise}/demos.npz --ebm runs/noise/${item.n_noise}/ebm
+      --set 'grid.n_traj=[${studies.noise_n_traj}]' --out runs/noise/${item.n_noise}/train/${item.method}
+    deps:
+      - stages/train.py
+      - src/icil/training.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/ebm.py
+      - src/icil/seeding.py
+      - src/icil/data/demos.py
+      - runs/noise/${item.n_noise}/demos.npz
+      - runs/noise/${item.n_noise}/ebm
+    params: *train_params
+    outs:
+      - runs/noise/${item.n_noise}/train/${item.method}
+
+  noise_evaluate:
+    matrix:
+      n_noise: ${studies.noise_sizes}
+      method: ${studies.noise_methods}
+    cmd: >-
+      python stages/evaluate.py --env ${studies.noise_env} --method ${item.method}
+      --model runs/noise/${item.n_noise}/train/${item.method} --experts data/experts/${studies.noise_env}
+      --set spurious.n_noise=${item.n_noise} --out runs/noise/${item.n_noise}/eval/${item.method}.csv
+    deps:
+      - stages/evaluate.py
+      - src/icil/evaluation.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/seeding.py
+      - runs/noise/${item.n_noise}/train/${item.method}
+      - data/experts/${studies.noise_env}
+    params:
+      - envs.${studies.noise_env}
+      - spurious
+      - evaluate
+      - grid.seed
+      - experts.random_baseline
+      - methods.${item.method}
+    outs:
+      - runs/noise/${item.n_noise}/eval/${item.method}.csv
+
   report:
-    cmd: python stages/report.py --eval runs/eval --experts data/experts --out reports
+    cmd: python stages/report.py --eval runs/eval --noise runs/noise --ebm runs/ebm --experts data/experts --out reports
     deps:
       - stages/report.py
       - src/icil/figures.py
       - src/icil/stats.py
       - runs/eval
+      - runs/noise
+      - runs/ebm
       - data/experts
     params:
       - report
       - grid.envs
       - grid.methods
+      - studies
     outs:
       - reports/figure3_scaled_test_return.png:
           cache: false
+      - reports/figure5_ablation.png:
+          cache: false
       - reports/figure6_train_vs_test.png:
+          cache: false
+      - reports/figure7_noise_size.png:
           cache: false
       - reports/table3.md:
           cache: false
       - reports/summary.md:
+          cache: false
+      - reports/ebm_diagnostics.md:
           cache: false
     metrics:
       - reports/metrics.json:
@@ -116,4 +293,6 @@ stages:
 
 plots:
   - reports/figure3_scaled_test_return.png
+  - reports/figure5_ablation.png
   - reports/figure6_train_vs_test.png
+  - reports/figure7_noise_size.png

@@ -6,7 +6,7 @@
 
 grid:                       # the experiment grid (appendix E.1)
   envs: [acrobot, cartpole, lunarlander]
-  methods: [bc, bc_irm]
+  methods: [bc, bc_irm, icil]
   n_traj: [1, 5, 10, 15, 20]  # trajectories per training environment
   repetitions: 10
   seed: 0                   # root seed of members, demonstrations and test environments
@@ -116,6 +116,21 @@ ebm_mimic:                  # the same for MIMIC-III (appendix B): K = 50, N = 1
 
 methods:
   bc: {}
+  icil: &icil               # appendix C, Algorithm 2; every term's weight defaults to 1
+    rep_size: 16            # size of the causal and noise representations (released code: 16)
+    w_inv: 1.0
+    w_dyn: 1.0
+    w_mi: 1.0
+    w_pi: 1.0
+    w_energy: 1.0
+    gumbel_temperature: 1.0
+    mine_learning_rate: 0.0001   # released code's value; the paper gives none
+    released_code: false    # released code: MI and energy terms without gradient, phi and pi stepped twice
+  # Ablations (Figure 5): ICIL with one term removed. Add a line to add a variant.
+  icil_no_inv: {<<: *icil, variant_of: icil, w_inv: 0.0}
+  icil_no_dyn: {<<: *icil, variant_of: icil, w_dyn: 0.0}
+  icil_no_mi: {<<: *icil, variant_of: icil, w_mi: 0.0}
+  icil_no_energy: {<<: *icil, variant_of: icil, w_energy: 0.0}
   bc_irm:
     bc: {}
     irm:
@@ -136,6 +151,14 @@ report:
   seed: 0
   figure6_env: cartpole
   figure6_methods: [bc, bc_irm, icil]
+
+studies:                    # appendix F
+  ablation_env: cartpole    # Figure 5: ICIL, these variants and BC
+  ablation_methods: [icil_no_inv, icil_no_dyn, icil_no_mi, icil_no_energy]
+  noise_env: cartpole       # Figure 7: the number of noise variables at one N_traj
+  noise_n_traj: 5
+  noise_sizes: [3, 6, 9, 12]
+  noise_methods: [bc, icil]   # the paper also has EDM (issue: baselines)
 
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:

@@ -28,13 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from icil.config import TrainConfig
+from icil.config import EBMConfig, TrainConfig
+from icil.ebm import EnergyModel, save_energy
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
 from icil.methods.registry import method_schema, registered_methods
 from icil.seeding import member_seed
-from icil.config import EBMConfig
-from icil.ebm import EnergyModel, save_energy
 from icil.training import Member, TrainJob, train_members, train_parallel
 
 torch.set_num_threads(1)

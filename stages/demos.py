@@ -12,7 +12,7 @@ from icil.tracking import flatten, stage_run
 
 def main() -> None:
     args = parse_args("Collect expert demonstrations in the training environments.", "env", "experts", "out")
-    params = setup(args.params)
+    params = setup(args.params, args.set)
     gym_id = params.env(args.env).gym_id
     expert = load_expert(Path(args.experts))
     with stage_run(params.tracking.enabled, repo_root(), "demos", f"demos@{args.env}", {"env": args.env},

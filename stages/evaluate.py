@@ -28,7 +28,7 @@ from icil.training import load_checkpoint, select_state
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
                       "out")
-    params = setup(args.params)
+    params = setup(args.params, args.set)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
     try:
@@ -60,7 +60,7 @@ def main() -> None:
             else:
                 envs = [EvalEnv(spurious.train_matrix(spec, 0), spurious.env_index_value(spec, 0)) for _ in members]
             seeds = [episode_seeds(root, args.env, "eval", split, m.repetition, count=episodes) for m in members]
-            jobs.append(EvalJob(args.method, params.method(args.method), ckpt.task, params.train, members,
+            jobs.append(EvalJob(params.method_kind(args.method), params.method(args.method), ckpt.task, params.train, members,
                                 select_state(ckpt.state_dict, chunk), gym_id, envs, seeds, spec,
                                 str(model_file), str(vecnorm) if vecnorm else None,
                                 derive_seed(root, args.env, "eval-state-noise", split, start),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from icil import figures
@@ -18,32 +19,22 @@ from icil.stage import (
 )
 from icil.tracking import stage_run
 
-
-def load_evaluations(folder: Path, envs: list[str], methods: list[str]) -> pd.DataFrame:
-    """The evaluate stage's CSVs of the grid's (env, method) cells, concatenated."""
-    frames = []
-    for env in envs:
-        for method in methods:
-            path = folder / env / f"{method}.csv"
-            if not path.exists():
-                raise SystemExit(f"error: evaluation output not found: {path} (run `dvc repro evaluate`)")
-            frames.append(pd.read_csv(path))
-    return pd.concat(frames, ignore_index=True)
+OUTPUTS = ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
+           "figure7_noise_size.png", "table3.md", "summary.md", "ebm_diagnostics.md", "metrics.json")
 
 
-def main() -> None:
-    args = parse_args("Draw the figures and tables.", "eval", "experts", "out")
-    params = setup(args.params)
-    cfg = params.report
-    boot = {"n_boot": cfg.n_boot, "confidence": cfg.confidence, "seed": cfg.seed}
-    df = load_evaluations(Path(args.eval), params.grid.envs, params.grid.methods)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    figures.plot_scaled_return_vs_ntraj(df, out / "figure3_scaled_test_return.png", **boot)
-    figures.plot_train_vs_test(df, out / "figure6_train_vs_test.png", cfg.figure6_env, cfg.figure6_methods, **boot)
+def read_csvs(paths: list[Path]) -> pd.DataFrame:
+    """The evaluate stage's CSVs, concatenated; a missing one names itself."""
+    for path in paths:
+        if not path.exists():
+            raise SystemExit(f"error: evaluation output not found: {path} (run `dvc repro`)")
+    return pd.concat([pd.read_csv(p) for p in paths], ignore_index=True)
+
+
+def table3_rows(folder: Path, envs: list[str]) -> list[dict]:
     rows = []
-    for env in params.grid.envs:
-        t3 = read_json(Path(args.experts) / env / "table3.json", "Table 3 measurements")
+    for env in envs:
+        t3 = read_json(folder / env / "table3.json", "Table 3 measurements")
         info = task_info(t3["gym_id"])
         rows.append({"env": env, "gym_id": t3["gym_id"], "obs_dim": info.state_dim, "n_actions": info.n_actions,
                      "expert_algo": t3["algo"].upper(), "expert_mean": t3["expert"]["mean"],
@@ -51,16 +42,52 @@ def main() -> None:
                      "untrained_net_std": t3["untrained_network"]["std"], "uniform_mean": t3["uniform"]["mean"],
                      "uniform_std": t3["uniform"]["std"], "paper_random": t3["paper_random"],
                      "paper_expert": t3["paper_expert"]})
+    return rows
+
+
+def ebm_rows(folder: Path, envs: list[str]) -> list[dict]:
+    rows = []
+    for env in envs:
+        diag = read_json(folder / env / "diagnostics.json", "energy-model diagnostics")
+        members = diag["members"]
+        rows.append({"env": env, "expert": float(np.mean([m["expert"] for m in members])),
+                     "random": float(np.mean([m["random"] for m in members])),
+                     "samples": float(np.mean([m["samples"] for m in members])),
+                     "below": sum(m["expert_below_random"] for m in members), "members": len(members)})
+    return rows
+
+
+def main() -> None:
+    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "experts", "out")
+    params = setup(args.params, args.set)
+    cfg, grid, studies = params.report, params.grid, params.studies
+    boot = {"n_boot": cfg.n_boot, "confidence": cfg.confidence, "seed": cfg.seed}
+    evals = Path(args.eval)
+    df = read_csvs([evals / env / f"{m}.csv" for env in grid.envs for m in grid.methods])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    figures.plot_scaled_return_vs_ntraj(df, out / "figure3_scaled_test_return.png", **boot)
+    figures.plot_train_vs_test(df, out / "figure6_train_vs_test.png", cfg.figure6_env, cfg.figure6_methods, **boot)
+    ablation = ["icil", *studies.ablation_methods, "bc"]
+    ablation_df = read_csvs([evals / studies.ablation_env / f"{m}.csv" for m in studies.ablation_methods])
+    figures.plot_ablation(pd.concat([df, ablation_df], ignore_index=True), out / "figure5_ablation.png",
+                          studies.ablation_env, ablation, **boot)
+    noise_df = read_csvs([Path(args.noise) / str(n) / "eval" / f"{m}.csv"
+                          for n in studies.noise_sizes for m in studies.noise_methods])
+    figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", **boot)
     atomic_write_text(out / "table3.md", "# Table 3: environments, demonstrators and random policies\n\n"
-                      + figures.table3_markdown(rows) + "\n")
+                      + figures.table3_markdown(table3_rows(Path(args.experts), grid.envs)) + "\n")
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
-                      + figures.summary_markdown(df, **boot) + "\n")
+                      + figures.summary_markdown(pd.concat([df, ablation_df], ignore_index=True), **boot) + "\n")
+    atomic_write_text(out / "ebm_diagnostics.md", "# Energy models of the expert observations\n\n"
+                      "Mean energy over every member (lower = more expert-like).\n\n"
+                      + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs)) + "\n")
     write_json(out / "metrics.json", figures.summary_metrics(df, **boot))
-    with stage_run(params.tracking.enabled, repo_root(), "report", "report", {}, params.tracking.experiment_prefix) as tracker:
-        for name in ("figure3_scaled_test_return.png", "figure6_train_vs_test.png", "table3.md", "summary.md",
-                     "metrics.json"):
+    with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},
+                   params.tracking.experiment_prefix) as tracker:
+        for name in OUTPUTS:
             tracker.log_artifact(out / name)
-    print(f"report: {len(df)} evaluation rows -> {out}")
+    print(f"report: {len(df) + len(ablation_df) + len(noise_df)} evaluation rows -> {out}")
 
 
 if __name__ == "__main__":

@@ -17,8 +17,8 @@ from icil.training import Member, TrainJob, save_checkpoint, train_parallel
 
 
 def main() -> None:
-    args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "out")
-    params = setup(args.params)
+    args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "ebm", "out")
+    params = setup(args.params, args.set)
     method_cfg = params.method(args.method)
     demos_path = Path(args.demos)
     try:
@@ -29,8 +29,9 @@ def main() -> None:
     grid = params.grid
     members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
                for r in range(grid.repetitions)]
-    job = TrainJob(args.method, method_cfg, task, params.train, demos_path, members, max(grid.n_traj),
-                   args.env, params.runtime.progress, params.runtime.torch_threads)
+    job = TrainJob(params.method_kind(args.method), method_cfg, task, params.train, demos_path, members,
+                   params.demos.trajectories_per_env // grid.repetitions, args.env, params.runtime.progress,
+                   params.runtime.torch_threads, Path(args.ebm) / "model.pt")
     tags = {"env": args.env, "method": args.method}
     with stage_run(params.tracking.enabled, repo_root(), "train", f"train@{args.env}-{args.method}", tags,
                    params.tracking.experiment_prefix) as tracker:

@@ -9,7 +9,13 @@ import torch
 
 from icil.config import EBMConfig
 from icil.data import demos as demo_io
-from icil.ebm import PCDTrainer, diagnostics, load_energy, pooled_observations, save_energy
+from icil.ebm import (
+    PCDTrainer,
+    diagnostics,
+    load_energy,
+    pooled_observations,
+    save_energy,
+)
 from icil.training import Member, MemberData
 
 MEMBERS = [Member(1, 0, 31), Member(3, 0, 32), Member(2, 1, 33)]

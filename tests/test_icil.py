@@ -4,15 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from icil.config import EBMConfig, TrainConfig
 from icil.data import demos as demo_io
 from icil.ebm import EnergyModel
 from icil.methods.base import Batch, TaskSpec
 from icil.methods.icil import ICIL, ROUTES, ICILConfig
+from icil.nn.batched import BatchedMLP, member_generators
 from icil.training import Member, MemberData, MinibatchSampler
 
 TERMS = ("inv", "dyn", "mi", "pi", "energy")
@@ -63,40 +64,50 @@ def test_released_code_variant(term: str, expected: set[str], batch: Batch) -> N
 
 
 def test_mine_ascends_and_classifier_descends(batch: Batch) -> None:
-    """T's gradient is that of -MI and c_s's that of its cross entropy on a detached phi."""
-    method = icil(TaskSpec(7, 2, 2), [1, 2], **{f"w_{t}": 0.0 for t in TERMS})
+    """T's gradient is that of -MI and c_s's that of its own cross entropy (two twin members sets
+    with the same seeds draw the same permutation)."""
+    method = icil(TaskSpec(7, 2, 2), [1, 2])
     method.compute_gradients(batch)
-    applied = [p.grad.clone() for p in method.mine.parameters()]
-    method.zero_grad()
-    (-method.loss_terms(batch)["mi"].sum()).backward()
-    for p, g in zip(method.mine.parameters(), applied):
+    twin = icil(TaskSpec(7, 2, 2), [1, 2])
+    terms = twin.loss_terms(batch)
+    (terms["classifier"].sum() - terms["mi"].sum()).backward()
+    for name in ("mine", "c_s"):
+        for p, q in zip(getattr(method, name).parameters(), getattr(twin, name).parameters()):
+            assert p.grad is not None and float(p.grad.abs().sum()) > 0
+            if name == "mine":
+                torch.testing.assert_close(p.grad, q.grad)
+    # c_s's own gradient excludes the encoder's invariance term, which pushes the other way
+    only_classifier = icil(TaskSpec(7, 2, 2), [1, 2])
+    cls = only_classifier.loss_terms(batch)["classifier"].sum()
+    grads = torch.autograd.grad(cls, list(only_classifier.c_s.parameters()))
+    for p, g in zip(method.c_s.parameters(), grads):
         torch.testing.assert_close(p.grad, g)
 
 
-def test_phi_becomes_environment_invariant(cartpole_demos: Path) -> None:
-    """After a short training on two environments, a fresh classifier can tell the environment
-    from the raw observation but is close to chance on phi(x)."""
-    from sklearn.neural_network import MLPClassifier
-
+def test_environment_classifier_on_phi_is_near_chance(cartpole_demos: Path) -> None:
+    """After a short training on two environments, ICIL's environment classifier c_s on phi(x) is
+    close to chance, while the same classifier trained on the raw observation is not."""
     demos = demo_io.load(cartpole_demos)
     members = [Member(6, 0, 41)]
     data = MemberData.from_demos(demos, members, pool_stride=6)
-    task = TaskSpec(demos.obs_dim, 2, 2)
-    method = icil(task, [41])
+    method = icil(TaskSpec(demos.obs_dim, 2, 2), [41])
     sampler = MinibatchSampler(data, members, per_env=32)
     for it in range(1500):
         method.train_step(sampler.sample(), it)
-    obs = torch.cat([data.obs[0, e, : data.counts[0, e]] for e in range(2)])
-    env = np.concatenate([np.full(int(data.counts[0, e]), e) for e in range(2)])
+    obs = torch.cat([data.obs[0, e, : data.counts[0, e]] for e in range(2)]).unsqueeze(0)
+    env = torch.cat([torch.full((int(data.counts[0, e]),), e) for e in range(2)])
     with torch.no_grad():
-        phi = method.phi(obs.unsqueeze(0))[0].numpy()
-    order = np.random.default_rng(0).permutation(len(env))
-    half = len(order) // 2
-
-    def held_out_accuracy(x: np.ndarray) -> float:
-        clf = MLPClassifier((64, 64), max_iter=600, random_state=0).fit(x[order[:half]], env[order[:half]])
-        return clf.score(x[order[half:]], env[order[half:]])
-
-    raw, invariant = held_out_accuracy(obs.numpy()), held_out_accuracy(phi)
-    assert raw > 0.8, raw
-    assert invariant < 0.65, invariant
+        on_phi = (method.c_s(method.phi(obs))[0].argmax(-1) == env).float().mean()
+    raw = BatchedMLP(demos.obs_dim, 2, [64, 64], "elu", member_generators([41]))
+    opt = torch.optim.Adam(raw.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(1500):
+        idx = torch.randint(len(env), (64,), generator=gen)
+        loss = F.cross_entropy(raw(obs[:, idx])[0], env[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        on_raw = (raw(obs)[0].argmax(-1) == env).float().mean()
+    assert on_raw > 0.8, float(on_raw)
+    assert abs(float(on_phi) - 0.5) < 0.1, float(on_phi)

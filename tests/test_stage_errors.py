@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO
+
 from icil.stage import atomic_dir, atomic_write_text
 
 

@@ -65,8 +65,13 @@ SPLIT_LINESTYLES = {"test": "-", "train": "--"}
 
 
 def method_label(method: str) -> str:
-    """Display name of a method (the raw name when unknown)."""
-    return METHOD_LABELS.get(method, method)
+    """Display name of a method; ``<base>_no_<term>`` ablations read "<Base> w/o L_<term>"."""
+    if method in METHOD_LABELS:
+        return METHOD_LABELS[method]
+    base, sep, term = method.partition("_no_")
+    if sep and base in METHOD_LABELS:
+        return f"{METHOD_LABELS[base]} w/o L_{term}"
+    return method
 
 
 def env_label(env: str) -> str:
@@ -128,13 +133,13 @@ def _reference_lines(ax: Axes) -> None:
     ax.set_ylim(min(lo, -0.08), max(hi, 1.08))
 
 
-def _draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-") -> None:
-    """Mean line with markers and its bootstrap band, one point per ``n_traj``."""
-    s = summary.sort_values("n_traj")
+def _draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-", x: str = "n_traj") -> None:
+    """Mean line with markers and its bootstrap band, one point per value of ``x``."""
+    s = summary.sort_values(x)
     colour, marker = method_style(method)
     label = method_label(method)
-    ax.plot(s["n_traj"], s["mean"], color=colour, marker=marker, linestyle=linestyle, label=label)
-    ax.fill_between(s["n_traj"], s["lo"], s["hi"], color=colour, alpha=0.2, linewidth=0)
+    ax.plot(s[x], s["mean"], color=colour, marker=marker, linestyle=linestyle, label=label)
+    ax.fill_between(s[x], s["lo"], s["hi"], color=colour, alpha=0.2, linewidth=0)
 
 
 def _legend_entries(axes: Sequence[Axes]) -> tuple[list[Artist], list[str]]:
@@ -207,6 +212,67 @@ def plot_train_vs_test(
         handles += [Line2D([], [], color="0.3", linestyle=ls) for ls in SPLIT_LINESTYLES.values()]
         labels += [f"{split} environment" for split in SPLIT_LINESTYLES]
         fig.legend(handles, labels, loc="outside right center", frameon=False)
+
+
+def plot_ablation(
+    df: pd.DataFrame,
+    path: str | os.PathLike,
+    env: str,
+    methods: Sequence[str],
+    n_boot: int = N_BOOT,
+    confidence: float = CONFIDENCE,
+    seed: int = SEED,
+) -> None:
+    """Figure 5: scaled test return against ``n_traj`` for ICIL, each ablated variant and BC on one env."""
+    rows = df[(df["env"] == env) & df["method"].isin(methods) & (df["split"] == "test")]
+    if rows.empty:
+        raise ValueError(f"no test rows for env {env!r} and methods {list(methods)}")
+    summary = summarise(rows, ["method", "n_traj"], VALUE, n_boot, confidence, seed)
+    with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        for method in dict.fromkeys(methods):
+            part = summary[summary["method"] == method]
+            if not part.empty:
+                _draw_band(ax, part, method)
+        _reference_lines(ax)
+        ax.set_title(f"{env_label(env)}: ablation of ICIL's loss")
+        ax.set_xticks(sorted(summary["n_traj"].unique()))
+        ax.set_xlabel(XLABEL)
+        ax.set_ylabel(YLABEL_TEST)
+        fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
+
+
+def plot_noise_size(
+    df: pd.DataFrame,
+    path: str | os.PathLike,
+    n_boot: int = N_BOOT,
+    confidence: float = CONFIDENCE,
+    seed: int = SEED,
+) -> None:
+    """Figure 7: scaled test return against the number of noise variables, one line per method."""
+    rows = df[df["split"] == "test"]
+    if rows.empty:
+        raise ValueError("no test rows for the noise-size study")
+    summary = summarise(rows, ["method", "n_noise"], VALUE, n_boot, confidence, seed)
+    envs = sorted(rows["env"].unique())
+    n_traj = sorted(rows["n_traj"].unique())
+    with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        for method in _ordered(summary["method"], METHOD_LABELS):
+            _draw_band(ax, summary[summary["method"] == method], method, x="n_noise")
+        _reference_lines(ax)
+        ax.set_title(f"{', '.join(env_label(e) for e in envs)}: N_traj = {', '.join(map(str, n_traj))}")
+        ax.set_xticks(sorted(summary["n_noise"].unique()))
+        ax.set_xlabel("Number of noise variables")
+        ax.set_ylabel(YLABEL_TEST)
+        fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
+
+
+def ebm_markdown(rows: list[dict]) -> str:
+    """Energy-model diagnostics: mean energy of expert observations, U(-1, 1) draws and final
+    samples per env, and how many members rank expert observations below random ones."""
+    header = ["Environment", "E(expert)", "E(random)", "E(final samples)", "expert < random"]
+    body = [[env_label(r["env"]), f"{r['expert']:.3f}", f"{r['random']:.3f}", f"{r['samples']:.3f}",
+             f"{r['below']} of {r['members']}"] for r in rows]
+    return "\n".join(_markdown_table(header, body))
 
 
 def _pm(mean: float, std: float) -> str:

@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 
 from icil.config import TrainConfig
 from icil.data import demos as demo_io
+from icil.ebm import load_energy
 from icil.methods.base import Batch, Method, TaskSpec
 from icil.methods.registry import build_method
 from icil.seeding import derive_seed
@@ -145,6 +146,7 @@ class TrainJob:
     env_name: str
     progress: bool = True
     torch_threads: int = 1
+    energy_path: Path | None = None
 
 
 def train_members(job: TrainJob, position: int = 0) -> TrainResult:
@@ -156,6 +158,10 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     demos = demo_io.load(job.demos_path)
     data = MemberData.from_demos(demos, job.members, job.pool_stride)
     method = build_method(job.method, job.method_config, job.task, job.train, [m.seed for m in job.members])
+    if method.needs_energy_model:
+        if job.energy_path is None:
+            raise ValueError(f"method {job.method!r} needs the energy model of the `ebm` stage")
+        method.set_energy_model(load_energy(job.energy_path, [m.seed for m in job.members]))
     sampler = MinibatchSampler(data, job.members, job.train.batch_size // job.task.n_envs)
     n = len(job.members)
     failed_at = np.full(n, -1, np.int64)

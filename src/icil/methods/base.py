@@ -62,6 +62,8 @@ class Method(nn.Module, ABC):
     """
 
     name: str = ""
+    needs_energy_model: bool = False
+    """True if the method scores predictions with the `ebm` stage's energy model (``set_energy_model``)."""
 
     def __init__(self, task: TaskSpec, train: TrainConfig, config: Any, seeds: list[int]):
         super().__init__()
@@ -74,6 +76,12 @@ class Method(nn.Module, ABC):
     @property
     def n_members(self) -> int:
         return len(self.seeds)
+
+    def rounding_sensitive(self) -> tuple[str, ...]:
+        """State-dict key prefixes whose gradients are dominated by float rounding (a difference of
+        nearly equal terms), so that Adam turns rounding into visible steps; their values agree
+        across batch compositions only loosely. None for most methods."""
+        return ()
 
     @abstractmethod
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:

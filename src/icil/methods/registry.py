@@ -12,9 +12,11 @@ from typing import Any
 from icil.config import ConfigError, IRMConfig, TrainConfig
 from icil.methods.base import Method, RiskMethod, TaskSpec
 from icil.methods.bc import BC, BCConfig
+from icil.methods.icil import ICIL, ICILConfig
 
 BASE_METHODS: dict[str, tuple[type[Method], type]] = {
     "bc": (BC, BCConfig),
+    "icil": (ICIL, ICILConfig),
 }
 IRM_SUFFIX = "_irm"
 

@@ -1,0 +1,192 @@
+"""Invariant Causal Imitation Learning (appendix C, Algorithm 2), on the member axis.
+
+Networks (each 2 hidden layers of ``train.hidden`` with ELU): causal encoder phi, one noise
+encoder mu_e and one noise dynamics model g_eta_e per training environment, causal dynamics g_s,
+decoder psi(next causal latent, next noise latent) -> next observation, environment classifier
+c_s on phi, MINE statistics network T, and the policy pi on phi.
+
+Every parameter group is updated by exactly the loss terms of Algorithm 2 (lines 16-28), see
+:data:`ROUTES`: the representation terms reach phi, mu_e, g_s, g_eta_e and psi as listed, the
+energy term reaches only pi, c_s learns from its own cross entropy on a detached phi, and T
+ascends the MI bound on detached latents. The frozen energy model of the member's expert
+observations (stage `ebm`) scores the predicted next observation under a straight-through
+Gumbel-softmax action.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from icil.config import TrainConfig, bounded
+from icil.methods.base import Batch, Method, TaskSpec, adam
+from icil.nn.batched import BatchedMLP
+
+ROUTES: dict[str, tuple[str, ...]] = {
+    "inv": ("phi",),
+    "dyn": ("phi", "g_s", "psi", "mu", "g_eta"),
+    "mi": ("phi", "mu"),
+    "pi": ("phi", "policy"),
+    "energy": ("policy",),
+    "classifier": ("c_s",),
+    "mine": ("mine",),
+}
+"""Which parameter groups each loss term updates (Algorithm 2, lines 16-28)."""
+
+
+@dataclass
+class ICILConfig:
+    """ICIL's own knobs; the shared optimisation settings are in `train`."""
+
+    rep_size: int = bounded(16, ge=1, doc="size of the causal and noise representations (released code: 16)")
+    w_inv: float = bounded(1.0, ge=0.0)
+    w_dyn: float = bounded(1.0, ge=0.0)
+    w_mi: float = bounded(1.0, ge=0.0)
+    w_pi: float = bounded(1.0, ge=0.0)
+    w_energy: float = bounded(1.0, ge=0.0)
+    gumbel_temperature: float = bounded(1.0, gt=0.0)
+    mine_learning_rate: float = bounded(1e-4, gt=0.0, doc="T's Adam learning rate (released code: 1e-4)")
+    released_code: bool = bounded(False, doc="released code: MI and energy terms without gradient, phi and pi stepped twice")
+
+
+class ICIL(Method):
+    """ICIL with M members; ``set_energy_model`` must be called before training."""
+
+    name = "icil"
+    needs_energy_model = True
+
+    def __init__(self, task: TaskSpec, train: TrainConfig, config: ICILConfig, seeds: list[int]):
+        super().__init__(task, train, config, seeds)
+        d, a, r, e, h, act = task.obs_dim, task.n_actions, config.rep_size, task.n_envs, train.hidden, train.activation
+        g = self.generators
+
+        def mlp(i: int, o: int) -> BatchedMLP:
+            return BatchedMLP(i, o, h, act, g)
+
+        self.phi = mlp(d, r)
+        self.mu = nn.ModuleList([mlp(d, r) for _ in range(e)])
+        self.g_eta = nn.ModuleList([mlp(r + a, r) for _ in range(e)])
+        self.g_s = mlp(r + a, r)
+        self.psi = mlp(2 * r, d)
+        self.c_s = mlp(r, e)
+        self.mine = mlp(2 * r, 1)
+        self.policy = mlp(r, a)
+        object.__setattr__(self, "energy_model", None)  # frozen and external: not in the state dict
+        groups = self.groups()
+        rep = [p for k in ("phi", "g_s", "psi", "mu", "g_eta") for p in groups[k]]
+        lr = train.learning_rate
+        if config.released_code:
+            self.optimisers = [adam(rep + groups["policy"], lr), adam(groups["phi"] + groups["policy"], lr)]
+        else:
+            self.optimisers = [adam(rep + groups["policy"], lr)]
+        self.optimisers += [adam(groups["c_s"], lr), adam(groups["mine"], config.mine_learning_rate)]
+
+    def rounding_sensitive(self) -> tuple[str, ...]:
+        """MINE's T: its gradient is E_joint[grad T] - E_marginal[grad T], two nearly equal means
+        while s and eta are nearly independent (and exactly 0 for its output bias)."""
+        return ("mine.",)
+
+    def groups(self) -> dict[str, list[nn.Parameter]]:
+        """Parameter groups by the names used in :data:`ROUTES`."""
+        return {name: list(getattr(self, name).parameters())
+                for name in ("phi", "g_s", "psi", "mu", "g_eta", "c_s", "mine", "policy")}
+
+    def set_energy_model(self, energy: nn.Module) -> None:
+        """The members' frozen expert energy models (x [M, B, D] -> [M, B])."""
+        for p in energy.parameters():
+            p.requires_grad_(False)
+        object.__setattr__(self, "energy_model", energy)
+
+    def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.policy(self.phi(obs))
+
+    def _gumbel(self, shape: torch.Size) -> torch.Tensor:
+        """Standard Gumbel noise [M, ...] from each member's own generator."""
+        u = torch.stack([torch.rand(shape[1:], generator=gen) for gen in self.generators])
+        return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
+
+    def _permutation(self, n: int) -> torch.Tensor:
+        return torch.stack([torch.randperm(n, generator=gen) for gen in self.generators])
+
+    def _next_obs(self, s: torch.Tensor, eta: list[torch.Tensor], onehot: torch.Tensor) -> torch.Tensor:
+        """psi(g_s(s, a), g_eta_e(eta_e, a)): s [M, E*b, R], eta E x [M, b, R], onehot [M, E*b, A]."""
+        m, n, _ = s.shape
+        b = n // len(eta)
+        next_s = self.g_s(torch.cat([s, onehot], -1))
+        next_eta = torch.cat([g(torch.cat([eta_e, onehot[:, e * b:(e + 1) * b]], -1))
+                              for e, (g, eta_e) in enumerate(zip(self.g_eta, eta))], 1)
+        return self.psi(torch.cat([next_s, next_eta], -1))
+
+    def _mi(self, s: torch.Tensor, eta: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+        """MINE's Donsker-Varadhan bound per member: mean T(s, eta) - log mean exp T(s, eta[perm])."""
+        joint = self.mine(torch.cat([s, eta], -1)).squeeze(-1)
+        shuffled = torch.gather(eta, 1, perm.unsqueeze(-1).expand_as(eta))
+        marginal = self.mine(torch.cat([s, shuffled], -1)).squeeze(-1)
+        return joint.mean(1) - (torch.logsumexp(marginal, 1) - torch.log(torch.tensor(float(marginal.shape[1]))))
+
+    def loss_terms(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """Every loss of one iteration, per member [M]: Algorithm 2's five terms, the environment
+        classifier's cross entropy and MINE's bound (both from the same forward pass)."""
+        if self.energy_model is None:
+            raise RuntimeError("ICIL needs the energy model of the expert observations (stage `ebm`)")
+        cfg = self.config
+        m, e, b, d = batch.obs.shape
+        obs, actions, next_obs = batch.flat()
+        s = self.phi(obs)
+        eta = [mu(batch.obs[:, i]) for i, mu in enumerate(self.mu)]
+        env_logits = self.c_s(s)
+        log_probs = torch.log_softmax(env_logits, -1)
+        neg_entropy = (log_probs.exp() * log_probs).sum(-1).mean(1)
+        env_ids = torch.arange(e).repeat_interleave(b).expand(m, -1)
+        classifier = F.cross_entropy(env_logits.reshape(-1, e), env_ids.reshape(-1), reduction="none")
+        onehot = F.one_hot(actions, self.task.n_actions).float()
+        dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).sum(-1).mean(1)
+        mi = self._mi(s, torch.cat(eta, 1), self._permutation(e * b))
+        logits = self.policy(s)
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
+        with torch.set_grad_enabled(not cfg.released_code):
+            soft = torch.softmax((logits + self._gumbel(logits.shape)) / cfg.gumbel_temperature, -1)
+            hard = F.one_hot(soft.argmax(-1), self.task.n_actions).float()
+            sampled = hard + soft - soft.detach()  # straight-through Gumbel-softmax
+            energy = self.energy_model(self._next_obs(s, eta, sampled)).mean(1)
+        return {"inv": neg_entropy, "dyn": dyn, "mi": mi, "pi": ce.reshape(m, -1).mean(1), "energy": energy,
+                "classifier": classifier.reshape(m, -1).mean(1)}
+
+    def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
+        metrics = self.compute_gradients(batch)
+        for opt in self.optimisers:
+            opt.step()
+        return metrics
+
+    def compute_gradients(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """Set every parameter's ``.grad`` to the gradient of exactly its :data:`ROUTES` terms.
+
+        Two backward passes serve all routes: (1) inv + dyn + mi + pi with respect to phi, mu,
+        g_eta, g_s, psi and pi (each of these terms depends only on groups it is routed to);
+        (2) classifier - mi + energy with respect to c_s, T and pi (c_s sees only the classifier,
+        T only the MI bound, pi only the energy). The released-code variant keeps MI and energy
+        out of the representation and policy gradients.
+        """
+        cfg = self.config
+        terms = self.loss_terms(batch)
+        groups = self.groups()
+        mi_for_rep = terms["mi"].detach() if cfg.released_code else terms["mi"]
+        representation = (cfg.w_inv * terms["inv"] + cfg.w_dyn * terms["dyn"] + cfg.w_mi * mi_for_rep
+                          + cfg.w_pi * terms["pi"]).sum()
+        adversaries = (terms["classifier"] - terms["mi"]).sum()
+        if terms["energy"].requires_grad:
+            adversaries = adversaries + cfg.w_energy * terms["energy"].sum()
+        first = [p for k in ("phi", "g_s", "psi", "mu", "g_eta", "policy") for p in groups[k]]
+        second = groups["c_s"] + groups["mine"] + groups["policy"]
+        grads_first = torch.autograd.grad(representation, first, retain_graph=True, allow_unused=True)
+        grads_second = torch.autograd.grad(adversaries, second, allow_unused=True)
+        for p in first + second:
+            p.grad = None
+        for p, g in [*zip(first, grads_first), *zip(second, grads_second)]:
+            if g is not None:
+                p.grad = g if p.grad is None else p.grad + g
+        loss = sum(getattr(cfg, f"w_{k}") * terms[k] for k in ("inv", "dyn", "mi", "pi", "energy"))
+        return {**{k: v.detach() for k, v in terms.items()}, "loss": loss.detach()}
