@@ -217,7 +217,7 @@ def main() -> None:
         task = TaskSpec(demos.obs_dim, task_info("CartPole-v1").n_actions, demos.n_envs)
         energy_path = Path(tmp) / "energy.pt"  # untrained: timing only
         energy = EnergyModel(demos.obs_dim, EBMConfig(), [m.seed for m in members])
-        save_energy(energy_path, ENV, members, EBMConfig(), demos.obs_dim, energy)
+        save_energy(energy_path, ENV, members, EBMConfig(), demos.obs_dim, energy.state_dict())
         if "icil" in args.methods:
             _bench_icil(demos_path, energy_path, task, members, args.icil_iterations, args.workers)
         speedups = {m: _bench(m, demos_path, energy_path, task, members, args.iterations, args.sequential_sample)

@@ -5,11 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
-from tqdm.auto import tqdm
 
 from icil.data import demos as demo_io
-from icil.ebm import PCDTrainer, diagnostics, pooled_observations, save_energy
+from icil.ebm import fit_parallel, pooled_observations, save_energy
 from icil.seeding import member_seed
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
 from icil.tracking import ChildRun, flatten, stage_run
@@ -19,7 +17,6 @@ from icil.training import Member, MemberData
 def main() -> None:
     args = parse_args("Fit the energy model of every member's demonstrations.", "env", "demos", "out")
     params = setup(args.params, args.set)
-    torch.set_flush_denormal(True)
     cfg = params.ebm
     try:
         demos = demo_io.load(Path(args.demos))
@@ -34,14 +31,12 @@ def main() -> None:
     with stage_run(params.tracking.enabled, repo_root(), "ebm", f"ebm@{args.env}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm": cfg, "n_members": len(members)}))
-        trainer = PCDTrainer(data, counts, cfg, [m.seed for m in members])
-        bar = tqdm(range(cfg.iterations), desc=f"ebm {args.env} [{len(members)} members]",
-                   disable=not params.runtime.progress, mininterval=2.0)
-        history = trainer.train(bar)
-        diag = diagnostics(trainer)
+        fit = fit_parallel(data, counts, cfg, [m.seed for m in members], params.runtime.n_workers(),
+                           params.runtime.progress, args.env)
+        history, diag = fit.history, fit.diagnostics
         summary = {k: float(np.mean(v)) for k, v in diag.items()}
         with atomic_dir(Path(args.out)) as tmp:
-            save_energy(tmp / "model.pt", args.env, members, cfg, demos.obs_dim, trainer.model)
+            save_energy(tmp / "model.pt", args.env, members, cfg, demos.obs_dim, fit.state_dict)
             write_json(tmp / "diagnostics.json", {"env": args.env, "summary": summary,
                                                   "members": [{**m.__dict__, **{k: v[i] for k, v in diag.items()}}
                                                               for i, m in enumerate(members)]})

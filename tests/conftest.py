@@ -33,7 +33,7 @@ def cartpole_energy(cartpole_demos: Path, tmp_path_factory: pytest.TempPathFacto
     trainer = PCDTrainer(data, counts, cfg, [m.seed for m in TEST_MEMBERS])
     trainer.train()
     path = tmp_path_factory.mktemp("energy") / "model.pt"
-    save_energy(path, "cartpole", TEST_MEMBERS, cfg, data.shape[-1], trainer.model)
+    save_energy(path, "cartpole", TEST_MEMBERS, cfg, data.shape[-1], trainer.model.state_dict())
     return path
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -12,6 +13,8 @@ from icil.data import demos as demo_io
 from icil.ebm import (
     PCDTrainer,
     diagnostics,
+    fit_members,
+    fit_parallel,
     load_energy,
     pooled_observations,
     save_energy,
@@ -67,7 +70,7 @@ def test_langevin_direction(cartpole_demos: Path, ascent: bool) -> None:
 def test_checkpoint_selects_members_by_seed(cartpole_demos: Path, tmp_path: Path) -> None:
     trainer = trained(cartpole_demos, MEMBERS)
     path = tmp_path / "model.pt"
-    save_energy(path, "cartpole", MEMBERS, CFG, trainer.data.shape[-1], trainer.model)
+    save_energy(path, "cartpole", MEMBERS, CFG, trainer.data.shape[-1], trainer.model.state_dict())
     picked = load_energy(path, [33, 31])
     x = torch.randn(2, 5, trainer.data.shape[-1])
     with torch.no_grad():
@@ -77,3 +80,14 @@ def test_checkpoint_selects_members_by_seed(cartpole_demos: Path, tmp_path: Path
         load_energy(path, [99])
     with pytest.raises(FileNotFoundError, match="nowhere.pt"):
         load_energy(tmp_path / "nowhere.pt", [31])
+
+
+def test_worker_split_does_not_change_results(cartpole_demos: Path) -> None:
+    data, counts = member_data(cartpole_demos, MEMBERS)
+    seeds = [m.seed for m in MEMBERS]
+    cfg = EBMConfig(iterations=10, langevin_steps=5, buffer_size=200)
+    single, split = fit_members(data, counts, cfg, seeds), fit_parallel(data, counts, cfg, seeds, workers=2)
+    for key, value in single.state_dict.items():
+        torch.testing.assert_close(value, split.state_dict[key], rtol=1e-5, atol=1e-6)
+    for key, value in single.diagnostics.items():
+        np.testing.assert_allclose(value, split.diagnostics[key], rtol=1e-5, atol=1e-6)

@@ -81,6 +81,7 @@ class PCDTrainer:
 
     def __init__(self, data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int]):
         self.cfg = cfg
+        self.seeds = list(seeds)
         self.data = data
         self.counts = counts
         m, _, d = data.shape
@@ -169,16 +170,19 @@ def diagnostics(trainer: PCDTrainer, n_random: int = 1000) -> dict[str, list[flo
     m, _, d = trainer.data.shape
     mask = torch.arange(trainer.data.shape[1]).reshape(1, -1) < trainer.counts.reshape(-1, 1)
     e_data = (model(trainer.data) * mask).sum(1) / trainer.counts
-    gen = torch.Generator().manual_seed(0)
-    e_random = model.energy_scaled(torch.rand(m, n_random, d, generator=gen) * 2 - 1).mean(1)
+    draws = torch.stack([torch.rand(n_random, d, generator=g) * 2 - 1
+                         for g in member_generators([derive_seed(s, "energy-diagnostics") for s in trainer.seeds])])
+    e_random = model.energy_scaled(draws).mean(1)
     e_samples = model.energy_scaled(trainer.buffer).mean(1)
     return {"expert": e_data.tolist(), "random": e_random.tolist(), "samples": e_samples.tolist(),
             "expert_below_random": (e_data < e_random).tolist()}
 
 
-def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_dim: int, model: EnergyModel) -> None:
+def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_dim: int,
+                state_dict: dict[str, torch.Tensor]) -> None:
+    """Write the members' energy models (``state_dict`` of an :class:`EnergyModel`)."""
     torch.save({"format_version": ENERGY_VERSION, "env": env, "obs_dim": obs_dim, "config": dataclasses.asdict(cfg),
-                "members": [m.__dict__ for m in members], "state_dict": model.state_dict()}, path)
+                "members": [m.__dict__ for m in members], "state_dict": state_dict}, path)
 
 
 def load_energy(path: Path, seeds: list[int]) -> EnergyModel:
@@ -199,3 +203,47 @@ def load_energy(path: Path, seeds: list[int]) -> EnergyModel:
     model = EnergyModel(raw["obs_dim"], EBMConfig(**raw["config"]), seeds)
     model.load_state_dict({k: v.index_select(0, index) for k, v in raw["state_dict"].items()})
     return model.eval()
+
+
+@dataclass
+class EnergyFit:
+    """A fitted group of members: weights, per-iteration history and diagnostics."""
+
+    state_dict: dict[str, torch.Tensor]
+    history: EBMHistory
+    diagnostics: dict[str, list]
+
+
+def fit_members(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int],
+                progress: bool = False, label: str = "") -> EnergyFit:
+    """Fit the energy models of one group of members (data [M, Nmax, D], counts [M])."""
+    from tqdm.auto import tqdm
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    trainer = PCDTrainer(data, counts, cfg, seeds)
+    bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [{len(seeds)} members]", disable=not progress,
+               mininterval=2.0)
+    history = trainer.train(bar)
+    return EnergyFit(trainer.model.state_dict(), history, diagnostics(trainer))
+
+
+def fit_parallel(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int], workers: int,
+                 progress: bool = False, label: str = "") -> EnergyFit:
+    """:func:`fit_members` with the members split over ``workers`` processes (results unchanged)."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    import numpy as np
+
+    groups = [g for g in np.array_split(np.arange(len(seeds)), max(1, min(workers, len(seeds)))) if len(g)]
+    if len(groups) == 1:
+        return fit_members(data, counts, cfg, seeds, progress, label)
+    args = [(data[g].clone(), counts[g].clone(), cfg, [seeds[i] for i in g], progress, label) for g in groups]
+    with ProcessPoolExecutor(len(groups), mp_context=get_context("spawn")) as pool:
+        parts = list(pool.map(fit_members, *zip(*args)))
+    return EnergyFit(
+        {k: torch.cat([p.state_dict[k] for p in parts]) for k in parts[0].state_dict},
+        EBMHistory(*(torch.cat([getattr(p.history, f) for p in parts], 1) for f in ("loss", "energy_pos", "energy_neg"))),
+        {k: [v for p in parts for v in p.diagnostics[k]] for k in parts[0].diagnostics},
+    )
