@@ -77,8 +77,11 @@ def main() -> None:
     figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", **boot)
     atomic_write_text(out / "table3.md", "# Table 3: environments, demonstrators and random policies\n\n"
                       + figures.table3_markdown(table3_rows(Path(args.experts), grid.envs)) + "\n")
+    n_traj = studies.noise_n_traj
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
-                      + figures.summary_markdown(pd.concat([df, ablation_df], ignore_index=True), **boot) + "\n")
+                      + figures.summary_markdown(pd.concat([df, ablation_df], ignore_index=True), **boot)
+                      + f"\n\n### Noise size ({figures.env_label(studies.noise_env)}, N_traj = {n_traj}, Figure 7)\n\n"
+                      + figures.noise_markdown(noise_df, **boot) + "\n")
     atomic_write_text(out / "ebm_diagnostics.md", "# Energy models of the expert observations\n\n"
                       "Mean energy over every member (lower = more expert-like).\n\n"
                       + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs)) + "\n")

@@ -266,6 +266,18 @@ def plot_noise_size(
         fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
 
 
+def noise_markdown(df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED) -> str:
+    """Figure 7's numbers: rows = methods, columns = numbers of noise variables, "mean [lo, hi]"."""
+    summary = summarise(df[df["split"] == "test"], ["method", "n_noise"], VALUE, n_boot, confidence, seed)
+    sizes = sorted(summary["n_noise"].unique())
+    body = []
+    for method in _ordered(summary["method"], METHOD_LABELS):
+        part = summary[summary["method"] == method].set_index("n_noise")
+        body.append([method_label(method)] + [_ci(*part.loc[n, ["mean", "lo", "hi"]]) if n in part.index else "–"
+                                              for n in sizes])
+    return "\n".join(_markdown_table(["Method", *(f"{n} noise variables" for n in sizes)], body))
+
+
 def ebm_markdown(rows: list[dict]) -> str:
     """Energy-model diagnostics: mean energy of expert observations, U(-1, 1) draws and final
     samples per env, and how many members rank expert observations below random ones."""
