@@ -53,6 +53,11 @@ METHOD_STYLES = {
     "valuedice": ("#6a3d9a", "P"),
     "valuedice_irm": ("#b294c7", "X"),
     "icil": ("#e31a1c", "*"),
+    # ICIL's ablation variants (Figure 5)
+    "icil_no_inv": ("#8c564b", "h"),
+    "icil_no_dyn": ("#7f7f7f", "p"),
+    "icil_no_mi": ("#bcbd22", "<"),
+    "icil_no_energy": ("#e377c2", ">"),
 }
 _FALLBACK_COLOURS = ("#8c564b", "#7f7f7f", "#bcbd22", "#17becf", "#e377c2", "#000000")
 _FALLBACK_MARKERS = ("h", "p", "<", ">", "8", "H")
@@ -151,6 +156,16 @@ def _legend_entries(axes: Sequence[Axes]) -> tuple[list[Artist], list[str]]:
     return list(entries.values()), list(entries.keys())
 
 
+def _finish_panel(fig: Figure, ax: Axes, title: str, xticks: Iterable, xlabel: str, ylabel: str) -> None:
+    """Reference lines, title, axis labels and the outside legend of a one-panel figure."""
+    _reference_lines(ax)
+    ax.set_title(title)
+    ax.set_xticks(sorted(xticks))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
+
+
 def plot_scaled_return_vs_ntraj(
     df: pd.DataFrame,
     path: str | os.PathLike,
@@ -233,12 +248,8 @@ def plot_ablation(
             part = summary[summary["method"] == method]
             if not part.empty:
                 _draw_band(ax, part, method)
-        _reference_lines(ax)
-        ax.set_title(f"{env_label(env)}: ablation of ICIL's loss")
-        ax.set_xticks(sorted(summary["n_traj"].unique()))
-        ax.set_xlabel(XLABEL)
-        ax.set_ylabel(YLABEL_TEST)
-        fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
+        _finish_panel(fig, ax, f"{env_label(env)}: ablation of ICIL's loss", summary["n_traj"].unique(), XLABEL,
+                      YLABEL_TEST)
 
 
 def plot_noise_size(
@@ -258,12 +269,8 @@ def plot_noise_size(
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
         for method in _ordered(summary["method"], METHOD_LABELS):
             _draw_band(ax, summary[summary["method"] == method], method, x="n_noise")
-        _reference_lines(ax)
-        ax.set_title(f"{', '.join(env_label(e) for e in envs)}: N_traj = {', '.join(map(str, n_traj))}")
-        ax.set_xticks(sorted(summary["n_noise"].unique()))
-        ax.set_xlabel("Number of noise variables")
-        ax.set_ylabel(YLABEL_TEST)
-        fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
+        _finish_panel(fig, ax, f"{', '.join(env_label(e) for e in envs)}: N_traj = {', '.join(map(str, n_traj))}",
+                      summary["n_noise"].unique(), "Number of noise variables", YLABEL_TEST)
 
 
 def noise_markdown(df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED) -> str:
