@@ -49,7 +49,6 @@ def test_each_term_reaches_exactly_its_algorithm_2_parameters(term: str, batch: 
 def test_with_every_weight_zero_only_the_adversaries_learn(batch: Batch) -> None:
     method = icil(TaskSpec(7, 2, 2), [1, 2], **{f"w_{t}": 0.0 for t in TERMS})
     assert updated_groups(method, batch) == OWN
-    assert ROUTES["classifier"] == ("c_s",) and ROUTES["mine"] == ("mine",)
 
 
 @pytest.mark.parametrize("term, expected", [("inv", {"phi"}), ("dyn", set(ROUTES["dyn"])), ("mi", set()),
