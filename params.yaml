@@ -6,7 +6,7 @@
 
 grid:                       # the experiment grid (appendix E.1)
   envs: [acrobot, cartpole, lunarlander]
-  methods: [bc, bc_irm, icil]
+  methods: &grid_methods [bc, bc_irm, rcal, rcal_irm, edm, edm_irm, valuedice, valuedice_irm, icil]
   n_traj: [1, 5, 10, 15, 20]  # trajectories per training environment
   repetitions: 10
   seed: 0                   # root seed of members, demonstrations and test environments
@@ -131,13 +131,35 @@ methods:
   icil_no_dyn: {<<: *icil, variant_of: icil, w_dyn: 0.0}
   icil_no_mi: {<<: *icil, variant_of: icil, w_mi: 0.0}
   icil_no_energy: {<<: *icil, variant_of: icil, w_energy: 0.0}
+  rcal: &rcal               # appendix E.2: cross entropy on Q-logits + L1 on the implied rewards
+    sparsity_weight: 0.01
+    discount: 0.99          # gamma of r(s, a) = Q(s, a) - gamma max Q(s', .); the paper gives none
+  edm: &edm                 # appendix E.2: joint persistent SGLD on E(s) = -logsumexp f(s)
+    sgld_buffer_size: 10000 # kappa
+    sgld_steps: 20          # l
+    sgld_step_size: 0.01    # alpha
+    sgld_noise: 0.01        # sigma
+    sgld_reinit: 0.05       # delta
+    negatives_per_env: 32   # SGLD samples per training environment and iteration (= batch share)
+  valuedice: &valuedice     # appendix E.2, strictly offline (expert data only), Gumbel-softmax actor
+    discount: 0.99
+    actor_learning_rate: 0.00001
+    nu_learning_rate: 0.001
+    nu_grad_penalty: 10.0   # reference code's nu_reg
+    orthogonal_reg: 0.0001  # reference code's actor regulariser
+    gumbel_temperature: 1.0
+    activation: relu        # actor and nu are 2x64 ReLU (appendix E.2)
+  # IRMv1 variants (appendix D): the base method's knobs under its name, IRMv1's under `irm`.
   bc_irm:
     bc: {}
-    irm:
+    irm: &irm
       penalty_weight: 10.0
       anneal_iters: 1000
       anneal_weight: 1.0
       rescale: true
+  rcal_irm: {rcal: *rcal, irm: *irm}
+  edm_irm: {edm: *edm, irm: *irm}
+  valuedice_irm: {valuedice: *valuedice, irm: *irm}
 
 evaluate:
   test_episodes: 300
@@ -158,7 +180,7 @@ studies:                    # appendix F
   noise_env: cartpole       # Figure 7: the number of noise variables at one N_traj
   noise_n_traj: 5
   noise_sizes: [3, 6, 9, 12]
-  noise_methods: [bc, icil]   # the paper also has EDM (issue: baselines)
+  noise_methods: [bc, edm, icil]   # as in the paper
 
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:
@@ -170,3 +192,49 @@ runtime:
 tracking:
   enabled: true
   experiment_prefix: icil
+
+# The healthcare experiment (appendix E.1): MIMIC-III mechanical ventilation. docs/mimic.md.
+mimic:
+  source: data/mimic/synthetic   # a MIMIC-III v1.4 folder; default: the synthetic cohort of `mimic_synthetic`
+  methods: *grid_methods    # methods trained and evaluated (default: every method of the grid)
+  repetitions: 10           # members per method, differing only in seed
+  synthetic:                # stage `mimic_synthetic`: tables in MIMIC-III v1.4's schema, no patient data
+    n_subjects: 7500        # ~6600 stays pass the cohort criteria (6000 are needed)
+    file_style: upper_gz    # NAME.csv.gz upper-case headers (full release) or lower_csv (demo style)
+    simulated_hours: 48     # hours of each stay with charted events
+    seed: 0
+  cohort:                   # applied in this order; counts in reports/mimic_datacard.md
+    min_age: 18.0           # adults
+    age_cap: 91.4           # MIMIC-III shows ages over 89 as ~300; median real age 91.4
+    first_admission_only: true
+    first_icu_stay_only: true
+    exclude_units: [NICU]
+    min_icu_hours: 12.0
+    max_icu_hours: 0.0      # 0 = no upper limit
+    hours: 24               # trajectories: the first 24 hours
+  reader:
+    memory_limit_mb: 3000   # peak memory bound of the extraction (fits a 16 GB laptop)
+    lab_hours_before: 6.0   # labs up to 6 h before INTIME count as hour 0
+  features:
+    window: 4               # observation = last 4 hours x 52 covariates = 208 values (+ channels)
+    padding: repeat_first   # hours before 0: repeat_first | zeros (training mean) | drop (start at hour 3)
+  environments:
+    sizes: [2000, 2000, 2000]   # patients: training env 0, training env 1, test env (disjoint, random)
+    train_p: [0.1, 0.2]     # P(spurious channel = action) in the training environments
+    test_p: 0.8             # ... in the test environment
+    n_channels: 20
+    otherwise: opposite     # a channel not equal to the action: opposite | random (a fair bit); docs/deviations.md
+    on_too_few: shrink      # fewer cohort stays than sum(sizes): shrink (warning) | error
+    seed: 0
+  evaluate:
+    average_precision: macro   # macro over both classes (released code) | positive (ventilated class only)
+  paper_icil: {accuracy: 0.855, roc_auc: 0.856, average_precision: 0.789}   # secondary summary of the paper
+
+mimic_train:                # the policy's settings for MIMIC (appendix E.2: as for every task)
+  iterations: 10000
+  batch_size: 64
+  learning_rate: 0.001
+  hidden: [64, 64]
+  activation: elu
+  log_every: 100
+  on_nonfinite: error

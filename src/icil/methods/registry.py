@@ -12,10 +12,16 @@ from typing import Any
 from icil.config import ConfigError, IRMConfig, TrainConfig
 from icil.methods.base import Method, RiskMethod, TaskSpec
 from icil.methods.bc import BC, BCConfig
+from icil.methods.edm import EDM, EDMConfig
 from icil.methods.icil import ICIL, ICILConfig
+from icil.methods.rcal import RCAL, RCALConfig
+from icil.methods.valuedice import ValueDICE, ValueDICEConfig
 
 BASE_METHODS: dict[str, tuple[type[Method], type]] = {
     "bc": (BC, BCConfig),
+    "rcal": (RCAL, RCALConfig),
+    "edm": (EDM, EDMConfig),
+    "valuedice": (ValueDICE, ValueDICEConfig),
     "icil": (ICIL, ICILConfig),
 }
 IRM_SUFFIX = "_irm"

@@ -1,0 +1,167 @@
+"""ValueDICE (Kostrikov et al. 2020; appendix E.2), strictly offline, for discrete actions.
+
+Networks (``train.hidden`` wide, ``activation`` = ReLU as the appendix states): the actor, whose
+logits give actions by straight-through Gumbel-softmax, and nu(s, onehot(a)) -> R. On an expert
+batch (s, a, s') of environment e, with the batch's own states as initial states s0 = s, policy
+actions a0 ~ pi(s) and a' ~ pi(s'):
+
+    d = nu(s, a) - gamma * nu(s', a')
+    J_e = log mean_b exp(d) - (1 - gamma) * mean_b nu(s, a0)
+
+J_e estimates -KL(d_pi || d_expert), so the actor's risk is R_e = -J_e (IRMv1 takes this risk,
+its dummy scale multiplying the actor's logits). nu minimises sum_e J_e + ``nu_grad_penalty`` *
+GP, GP = mean (||grad nu|| - 1)^2 at random interpolations between expert pairs (s, a) and
+policy pairs (s, a0), and at the policy's next pairs (s', a') (no replay buffer offline:
+docs/deviations.md). The actor minimises sum_e R_e + ``orthogonal_reg`` * sum_layers
+||W^T W (1 - I)||_F^2 and receives gradient only through its Gumbel-softmax actions and that
+penalty. Actor and nu have their own Adams (learning rates 1e-5 and 1e-3, appendix E.2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from icil.config import IRMConfig, TrainConfig, bounded
+from icil.methods.base import Batch, RiskMethod, TaskSpec, adam
+from icil.methods.irm import irmv1_objective
+from icil.nn.batched import BatchedLinear, BatchedMLP
+
+
+@dataclass
+class ValueDICEConfig:
+    """ValueDICE's own knobs (appendix E.2 and the reference code's defaults)."""
+
+    discount: float = bounded(0.99, ge=0.0, lt=1.0, doc="gamma")
+    actor_learning_rate: float = bounded(1e-5, gt=0.0, doc="appendix E.2")
+    nu_learning_rate: float = bounded(1e-3, gt=0.0, doc="appendix E.2 (the discriminator)")
+    nu_grad_penalty: float = bounded(10.0, ge=0.0, doc="weight of nu's gradient penalty (reference code: 10)")
+    orthogonal_reg: float = bounded(1e-4, ge=0.0, doc="actor's orthogonal regularisation (reference code: 1e-4)")
+    gumbel_temperature: float = bounded(1.0, gt=0.0)
+    activation: str = bounded("relu", choices=("elu", "relu", "tanh"), doc="actor and nu (appendix: ReLU)")
+
+
+class ValueDICE(RiskMethod):
+    """ValueDICE with M members; ``env_risks`` is the actor's risk -J_e."""
+
+    name = "valuedice"
+
+    def __init__(self, task: TaskSpec, train: TrainConfig, config: ValueDICEConfig, seeds: list[int],
+                 irm: IRMConfig | None = None):
+        super().__init__(task, train, config, seeds, irm)
+        d, a = task.obs_dim, task.n_actions
+        self.actor = BatchedMLP(d, a, train.hidden, config.activation, self.generators)
+        self.nu = BatchedMLP(d + a, 1, train.hidden, config.activation, self.generators)
+        self._gumbel_noise: torch.Tensor | None = None
+        self._penalty_points: torch.Tensor | None = None
+
+    def optimisers(self) -> list[torch.optim.Optimizer]:
+        if not hasattr(self, "_optimisers"):
+            self._optimisers = [adam(self.actor.parameters(), self.config.actor_learning_rate),
+                                adam(self.nu.parameters(), self.config.nu_learning_rate)]
+        return self._optimisers
+
+    def rounding_sensitive(self) -> tuple[str, ...]:
+        """nu: its gradient is a difference of nearly equal means (the expert pairs against the
+        discounted next pairs and the initial pairs), which Adam normalises into visible steps."""
+        return ("nu.",)
+
+    def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+    def _gumbel(self, shape: tuple[int, ...]) -> torch.Tensor:
+        """Standard Gumbel noise [M, *shape] from each member's own generator."""
+        u = torch.stack([torch.rand(shape, generator=g) for g in self.generators])
+        return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
+
+    def sample_actions(self, logits: torch.Tensor, gumbel: torch.Tensor) -> torch.Tensor:
+        """Straight-through Gumbel-softmax: one-hot forward, softmax gradient. [..., A] -> [..., A]."""
+        soft = torch.softmax((logits + gumbel) / self.config.gumbel_temperature, -1)
+        hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
+        return hard + soft - soft.detach()
+
+    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
+        """-J_e [M, E]; also keeps the policy's (detached) pairs for nu's gradient penalty."""
+        if self._gumbel_noise is None:
+            raise RuntimeError("ValueDICE's risks need this iteration's Gumbel noise (call train_step)")
+        gamma = self.config.discount
+        m, e, b, d = batch.obs.shape
+        logits = self.actor(torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, d)).reshape(m, e, 2 * b, -1)
+        if logit_scale is not None:
+            logits = logits * logit_scale
+        policy_actions = self.sample_actions(logits, self._gumbel_noise)
+        a0, a_next = policy_actions[:, :, :b], policy_actions[:, :, b:]
+        expert = torch.cat([batch.obs, F.one_hot(batch.actions, self.task.n_actions).to(batch.obs.dtype)], -1)
+        initial = torch.cat([batch.obs, a0], -1)
+        following = torch.cat([batch.next_obs, a_next], -1)
+        nu = self.nu(torch.cat([expert, following, initial], 2).reshape(m, 3 * e * b, -1)).reshape(m, e, 3 * b)
+        nu_expert, nu_next, nu_initial = nu[:, :, :b], nu[:, :, b:2 * b], nu[:, :, 2 * b:]
+        diff = nu_expert - gamma * nu_next
+        log_mean_exp = torch.logsumexp(diff, -1) - math.log(b)
+        objective = log_mean_exp - (1.0 - gamma) * nu_initial.mean(-1)
+        self._penalty_points = torch.cat([expert, initial, following], 2).detach()
+        return -objective
+
+    def gradient_penalty(self) -> torch.Tensor:
+        """Per member [M]: mean (||grad_x nu(x)|| - 1)^2 at interpolations of the expert and policy
+        pairs and at the policy's next pairs (points kept by the last ``env_risks``)."""
+        points = self._penalty_points
+        m, e, n3, k = points.shape
+        b = n3 // 3
+        expert, initial, following = points[:, :, :b], points[:, :, b:2 * b], points[:, :, 2 * b:]
+        alpha = torch.stack([torch.rand(e, b, 1, generator=g) for g in self.generators])
+        mixed = torch.cat([alpha * expert + (1.0 - alpha) * initial, following], 2).reshape(m, 2 * e * b, k)
+        mixed.requires_grad_(True)
+        (grad,) = torch.autograd.grad(self.nu(mixed).sum(), mixed, create_graph=True)
+        return (grad.norm(dim=-1) - 1.0).pow(2).mean(-1)
+
+    def orthogonality(self) -> torch.Tensor:
+        """Per member [M]: sum over the actor's layers of ||W^T W * (1 - I)||_F^2."""
+        total = torch.zeros(self.n_members)
+        for layer in self.actor.modules():
+            if isinstance(layer, BatchedLinear):
+                gram = layer.weight.transpose(1, 2) @ layer.weight  # [M, out, out]
+                off_diagonal = gram * (1.0 - torch.eye(gram.shape[-1]))
+                total = total + off_diagonal.pow(2).sum((1, 2))
+        return total
+
+    def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
+        m, e, b, _ = batch.obs.shape
+        self._gumbel_noise = self._gumbel((e, 2 * b, self.task.n_actions))
+        try:
+            if self.irm is None:
+                risks = self.env_risks(batch, None)
+                actor_loss = risks.sum(1)
+                metrics: dict[str, torch.Tensor] = {}
+            else:
+                actor_loss, risks, penalty = irmv1_objective(lambda w: self.env_risks(batch, w), self.irm, iteration,
+                                                             self.n_members, self.task.n_envs)
+                metrics = {"irm_penalty": penalty.detach().sum(1)}
+            orthogonality = self.orthogonality()
+            actor_loss = actor_loss + self.config.orthogonal_reg * orthogonality
+            gp = self.gradient_penalty()
+            nu_loss = -risks.sum(1) + self.config.nu_grad_penalty * gp
+        finally:
+            self._gumbel_noise = None
+            self._penalty_points = None
+        self._apply(actor_loss, nu_loss)
+        metrics.update({f"risk_env{i}": risks[:, i].detach() for i in range(e)})
+        metrics.update({"nu_loss": nu_loss.detach(), "grad_penalty": gp.detach(), "orthogonality": orthogonality.detach(),
+                        "loss": actor_loss.detach()})
+        return metrics
+
+    def _apply(self, actor_loss: torch.Tensor, nu_loss: torch.Tensor) -> None:
+        """Set the actor's gradient from ``actor_loss`` and nu's from ``nu_loss`` (both [M]); step both."""
+        groups: list[tuple[nn.Module, torch.Tensor]] = [(self.actor, actor_loss), (self.nu, nu_loss)]
+        params = [list(net.parameters()) for net, _ in groups]
+        grads = [torch.autograd.grad(loss.sum(), ps, retain_graph=True, allow_unused=True)
+                 for (_, loss), ps in zip(groups, params)]
+        for ps, gs in zip(params, grads):
+            for p, g in zip(ps, gs):
+                p.grad = torch.zeros_like(p) if g is None else g
+        for opt in self.optimisers():
+            opt.step()
