@@ -81,7 +81,8 @@ def main() -> None:
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
                       + figures.summary_markdown(pd.concat([df, ablation_df], ignore_index=True), **boot)
                       + f"\n\n### Noise size ({figures.env_label(studies.noise_env)}, N_traj = {n_traj}, Figure 7)\n\n"
-                      + figures.noise_markdown(noise_df, **boot) + "\n")
+                      + figures.noise_markdown(noise_df, **boot)
+                      + "\n\n## Every method against ICIL\n\n" + figures.comparison_markdown(df, "icil", **boot) + "\n")
     atomic_write_text(out / "ebm_diagnostics.md", "# Energy models of the expert observations\n\n"
                       "Mean energy over every member (lower = more expert-like).\n\n"
                       + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs)) + "\n")

@@ -14,7 +14,7 @@ from icil.methods.base import Batch, TaskSpec
 from icil.methods.edm import EDM
 from icil.methods.registry import build_method
 from icil.methods.valuedice import ValueDICE
-from icil.training import TrainJob, train_members
+from icil.training import NonFiniteLossError, TrainJob, train_members
 
 TASK = TaskSpec(obs_dim=2, n_actions=3, n_envs=2)
 EXPERT_PROBS = torch.tensor([0.6, 0.3, 0.1])
@@ -164,3 +164,14 @@ def test_valuedice_nu_and_actor_use_their_own_learning_rates() -> None:
     assert nu_opt.param_groups[0]["lr"] == cfg.nu_learning_rate == 1e-3
     assert {id(p) for p in actor_opt.param_groups[0]["params"]} == {id(p) for p in method.actor.parameters()}
     assert {id(p) for p in nu_opt.param_groups[0]["params"]} == {id(p) for p in method.nu.parameters()}
+
+
+def test_diverging_sgld_stops_the_run_naming_method_member_and_iteration(cartpole_demos: Path) -> None:
+    """A huge SGLD step sends the negatives' logsumexp to infinity: caught at once, or marked failed."""
+    cfg = default_config("edm")
+    cfg.sgld_step_size = 1e30
+    spec = TrainJob(**{**job("edm", cartpole_demos, MEMBERS[:2], None).__dict__, "method_config": cfg})
+    with pytest.raises(NonFiniteLossError, match=r"method 'edm' .* member n_traj=\d, repetition=\d .* iteration 0"):
+        train_members(spec)
+    marked = train_members(TrainJob(**{**spec.__dict__, "train": TrainConfig(iterations=5, on_nonfinite="mark_failed")}))
+    assert marked.failed.all() and (marked.failed_at == 0).all()

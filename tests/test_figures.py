@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from icil import figures
-from icil.stats import bootstrap_ci, summarise
+from icil.stats import bootstrap_ci, paired_differences, summarise
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 N_BOOT = 500
@@ -185,3 +185,19 @@ def test_summary_metrics_all_failed_cell_is_none(df: pd.DataFrame) -> None:
     leaf = figures.summary_metrics(broken, N_BOOT, 0.95, seed=0)["cartpole"]["bc"]["n_traj=1"]
     assert leaf == {"scaled_test_return": None, "ci_low": None, "ci_high": None}
     assert "n/a" in figures.summary_markdown(broken, N_BOOT, 0.95, seed=0)
+
+
+def test_paired_differences_pair_members_and_drop_failed_pairs(df: pd.DataFrame) -> None:
+    """bc_irm's test gap is 0.15 below train, bc's 0.3: bc_irm - bc is 0.15 plus paired noise."""
+    test = df[df["split"] == "test"]
+    diffs = paired_differences(test, "bc_irm", "scaled_return", n_boot=N_BOOT).set_index("env")
+    assert list(diffs["method"]) == ["bc", "bc"]
+    assert diffs.loc["acrobot", "n_pairs"] == 48 and diffs.loc["cartpole", "n_pairs"] == 50
+    ok = test[~test["failed"]].set_index(["env", "method", "n_traj", "repetition"])["scaled_return"]
+    pairs = [(n, r) for n in N_TRAJS for r in range(10) if ("acrobot", "bc_irm", n, r) not in FAILED]
+    expected = np.mean([ok["acrobot", "bc_irm", n, r] - ok["acrobot", "bc", n, r] for n, r in pairs])
+    assert diffs.loc["acrobot", "diff"] == pytest.approx(expected)
+    for env in ("acrobot", "cartpole"):
+        assert 0.0 < diffs.loc[env, "lo"] < diffs.loc[env, "diff"] < diffs.loc[env, "hi"]
+    table = figures.comparison_markdown(df, "bc_irm", n_boot=N_BOOT)
+    assert table.count("| BC-IRM higher |") == 2

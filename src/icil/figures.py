@@ -26,7 +26,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from icil.stats import CONFIDENCE, N_BOOT, SEED, summarise  # noqa: E402
+from icil.stats import CONFIDENCE, N_BOOT, SEED, paired_differences, summarise  # noqa: E402
 
 METHOD_LABELS = {
     "bc": "BC",
@@ -388,6 +388,31 @@ def summary_markdown(
                 for r in failed.itertuples(index=False)
             ]
             lines += ["Failed members (excluded): " + "; ".join(notes) + ".", ""]
+    return "\n".join(lines)
+
+
+def comparison_markdown(
+    df: pd.DataFrame, reference: str = "icil", n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+) -> str:
+    """Every method against ``reference`` on the test split, one table per env: both means over all
+    N_traj and the paired difference (reference - method) with its interval and a verdict."""
+    test = df[df["split"] == "test"]
+    diffs = paired_differences(test, reference, VALUE, n_boot, confidence, seed)
+    if diffs.empty:
+        return f"No method shares members with {method_label(reference)}."
+    ref = method_label(reference)
+    lines = [f"{ref} minus each method, scaled test return paired by (N_traj, repetition) and pooled over "
+             f"N_traj; {confidence:.0%} percentile bootstrap of the mean difference. \"{ref} higher\" means the "
+             "interval lies above 0.", ""]
+    for env in _ordered(diffs["env"], ENV_LABELS):
+        body = []
+        for r in diffs[diffs["env"] == env].set_index("method").loc[
+                _ordered(diffs.loc[diffs["env"] == env, "method"], METHOD_LABELS)].itertuples():
+            verdict = f"{ref} higher" if r.lo > 0 else (f"{method_label(r.Index)} higher" if r.hi < 0 else "no clear difference")
+            body.append([method_label(r.Index), f"{r.method_mean:.3f}", f"{r.reference_mean:.3f}",
+                         _ci(r.diff, r.lo, r.hi), str(r.n_pairs), verdict])
+        lines += [f"### {env_label(env)}", "",
+                  *_markdown_table(["Method", "Its mean", f"{ref} mean", f"{ref} - method", "Pairs", "Verdict"], body), ""]
     return "\n".join(lines)
 
 

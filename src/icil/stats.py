@@ -57,3 +57,36 @@ def summarise(
         keys = key if isinstance(key, tuple) else (key,)
         rows.append((*keys, mean, lo, hi, int((~failed).sum()), int(failed.sum())))
     return pd.DataFrame(rows, columns=[*by, *SUMMARY_COLUMNS])
+
+
+PAIR_KEYS = ["env", "n_traj", "repetition"]
+"""Members of two methods with these keys share demonstrations and test environment."""
+
+
+def paired_differences(
+    df: pd.DataFrame,
+    reference: str,
+    value: str,
+    n_boot: int = N_BOOT,
+    confidence: float = CONFIDENCE,
+    seed: int = SEED,
+) -> pd.DataFrame:
+    """Per env and method, ``reference``'s ``value`` minus the method's, paired by (n_traj, repetition)
+    and pooled over n_traj, with a percentile-bootstrap interval of the mean difference.
+
+    Returns columns ``env, method, method_mean, reference_mean, diff, lo, hi, n_pairs``; a pair is
+    dropped when either member failed. Methods absent from an env, and the reference itself, get no row.
+    """
+    ok = df[~df["failed"].astype(bool)]
+    ref = ok[ok["method"] == reference].set_index(PAIR_KEYS)[value]
+    rows = []
+    for (env, method), group in ok[ok["method"] != reference].groupby(["env", "method"], sort=True):
+        mine = group.set_index(PAIR_KEYS)[value]
+        common = mine.index.intersection(ref.index)
+        if common.empty:
+            continue
+        diff, lo, hi = bootstrap_ci((ref.loc[common] - mine.loc[common]).to_numpy(), n_boot, confidence, seed)
+        rows.append((env, method, float(mine.loc[common].mean()), float(ref.loc[common].mean()), diff, lo, hi,
+                     len(common)))
+    return pd.DataFrame(rows, columns=["env", "method", "method_mean", "reference_mean", "diff", "lo", "hi",
+                                       "n_pairs"])
