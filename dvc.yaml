@@ -291,6 +291,130 @@ stages:
       - reports/metrics.json:
           cache: false
 
+  # The healthcare experiment (appendix E.1, docs/mimic.md): MIMIC-III mechanical ventilation.
+  # `mimic.source` is the synthetic cohort by default, or a user's MIMIC-III v1.4 folder.
+  mimic_synthetic:
+    cmd: python stages/mimic_synthetic.py --out data/mimic/synthetic
+    deps:
+      - stages/mimic_synthetic.py
+      - src/icil/mimic/synthetic.py
+      - src/icil/mimic/covariates.py
+      - src/icil/mimic/schema.py
+      - src/icil/mimic/ventilation.py
+    params:
+      - mimic.synthetic
+    outs:
+      - data/mimic/synthetic
+
+  mimic_extract:
+    cmd: python stages/mimic_extract.py --source ${mimic.source} --out data/mimic/demos
+    deps:
+      - stages/mimic_extract.py
+      - src/icil/mimic/extract.py
+      - src/icil/mimic/schema.py
+      - src/icil/mimic/reader.py
+      - src/icil/mimic/cohort.py
+      - src/icil/mimic/ventilation.py
+      - src/icil/mimic/covariates.py
+      - src/icil/mimic/features.py
+      - src/icil/mimic/environments.py
+      - src/icil/mimic/datacard.py
+      - src/icil/data/demos.py
+      - src/icil/seeding.py
+      - ${mimic.source}
+    params:
+      - mimic.cohort
+      - mimic.reader.lab_hours_before
+      - mimic.features
+      - mimic.environments
+    outs:
+      - data/mimic/demos
+
+  mimic_ebm:
+    cmd: python stages/mimic_ebm.py --demos data/mimic/demos/train.npz --out runs/mimic/ebm
+    deps:
+      - stages/mimic_ebm.py
+      - src/icil/ebm.py
+      - src/icil/nn
+      - src/icil/mimic/experiment.py
+      - src/icil/seeding.py
+      - data/mimic/demos
+    params:
+      - ebm_mimic
+      - mimic.repetitions
+      - grid.seed
+    outs:
+      - runs/mimic/ebm
+
+  mimic_train:
+    matrix:
+      method: ${mimic.methods}
+    cmd: >-
+      python stages/mimic_train.py --method ${item.method} --demos data/mimic/demos/train.npz
+      --ebm runs/mimic/ebm --out runs/mimic/train/${item.method}
+    deps:
+      - stages/mimic_train.py
+      - src/icil/training.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/ebm.py
+      - src/icil/seeding.py
+      - src/icil/data/demos.py
+      - src/icil/mimic/experiment.py
+      - data/mimic/demos
+      - runs/mimic/ebm
+    params:
+      - mimic.repetitions
+      - grid.seed
+      - mimic_train
+      - methods.${item.method}
+    outs:
+      - runs/mimic/train/${item.method}
+
+  mimic_evaluate:
+    matrix:
+      method: ${mimic.methods}
+    cmd: >-
+      python stages/mimic_evaluate.py --method ${item.method} --model runs/mimic/train/${item.method}
+      --test data/mimic/demos/test.npz --out runs/mimic/eval/${item.method}.csv
+    deps:
+      - stages/mimic_evaluate.py
+      - src/icil/training.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/mimic/experiment.py
+      - runs/mimic/train/${item.method}
+      - data/mimic/demos
+    params:
+      - mimic.evaluate
+      - mimic_train
+      - methods.${item.method}
+    outs:
+      - runs/mimic/eval/${item.method}.csv
+
+  mimic_report:
+    cmd: python stages/mimic_report.py --eval runs/mimic/eval --demos data/mimic/demos --out reports
+    deps:
+      - stages/mimic_report.py
+      - src/icil/mimic/experiment.py
+      - src/icil/mimic/datacard.py
+      - src/icil/stats.py
+      - src/icil/figures.py
+      - runs/mimic/eval
+      - data/mimic/demos
+    params:
+      - report
+      - mimic.methods
+      - mimic.paper_icil
+    outs:
+      - reports/mimic_table.md:
+          cache: false
+      - reports/mimic_datacard.md:
+          cache: false
+    metrics:
+      - reports/mimic_metrics.json:
+          cache: false
+
 plots:
   - reports/figure3_scaled_test_return.png
   - reports/figure5_ablation.png

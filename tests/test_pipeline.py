@@ -35,7 +35,8 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
                 | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
                 | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
                    for m in studies.noise_methods}
-                | {"report"})
+                | {"report", "mimic_synthetic", "mimic_extract", "mimic_ebm", "mimic_report"}
+                | {f"mimic_{s}@{m}" for s in ("train", "evaluate") for m in params.mimic.methods})
     assert ran_stages(output) == expected
     for name in ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
                  "figure7_noise_size.png", "table3.md", "summary.md", "ebm_diagnostics.md", "metrics.json"):
@@ -45,6 +46,8 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
     assert len(table) == 2 * members and set(table.split) == {"test", "train"}
     assert table.scaled_return.notna().all()
     assert "CartPole" in (root / "reports/table3.md").read_text()
+    mimic = (root / "reports/mimic_table.md").read_text()
+    assert "SYNTHETIC" in mimic and "ICIL (paper)" in mimic and "0.855" in mimic
 
 
 def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
@@ -70,9 +73,13 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     params = root / "params.yaml"
     params.write_text(params.read_text().replace("test_episodes: 6", "test_episodes: 4"))
     changed = ran_stages(dvc("repro", cwd=root))
-    assert changed == ({f"evaluate@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm", "icil")}
-                       | {"ablation_evaluate@icil_no_inv", "noise_evaluate@3-bc", "noise_evaluate@3-icil",
-                          "noise_evaluate@6-bc", "noise_evaluate@6-icil", "report"})
+    p = OmegaConf.load(params)
+    studies = p.studies
+    # evaluation stages and the report only: no MIMIC stage reads `evaluate`
+    assert changed == ({f"evaluate@{e}-{m}" for e in p.grid.envs for m in p.grid.methods}
+                       | {f"ablation_evaluate@{m}" for m in studies.ablation_methods}
+                       | {f"noise_evaluate@{n}-{m}" for n in studies.noise_sizes for m in studies.noise_methods}
+                       | {"report"})
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     assert set(table[table.split == "test"].n_episodes) == {4}
     # a runtime-only setting changes no result, so nothing re-runs

@@ -189,6 +189,89 @@ class StudiesConfig:
 
 
 @dataclass
+class MimicSyntheticConfig:
+    """Stage `mimic_synthetic`: a synthetic cohort written in MIMIC-III v1.4's schema."""
+
+    n_subjects: int = bounded(7500, ge=1, doc="subjects generated (about 88% end up in the cohort)")
+    file_style: str = bounded("upper_gz", choices=("upper_gz", "lower_csv"),
+                              doc="NAME.csv.gz with upper-case headers (full release) or NAME.csv lower-case (demo)")
+    simulated_hours: int = bounded(48, ge=24, doc="hours of each ICU stay with charted events")
+    seed: int = bounded(0, ge=0)
+
+
+@dataclass
+class MimicCohortConfig:
+    """Cohort criteria, applied in this order (each count goes to the data card)."""
+
+    min_age: float = bounded(18.0, ge=0.0, doc="adults: age at INTIME in years")
+    age_cap: float = bounded(91.4, gt=0.0, doc="ages above 89 are shown as ~300 in MIMIC-III; they become this")
+    first_admission_only: bool = bounded(True, doc="only each subject's first hospital admission")
+    first_icu_stay_only: bool = bounded(True, doc="only the first ICU stay of the admission")
+    exclude_units: list[str] = bounded(["NICU"], doc="FIRST_CAREUNIT values left out")
+    min_icu_hours: float = bounded(12.0, ge=0.0, doc="minimum ICU length of stay")
+    max_icu_hours: float = bounded(0.0, ge=0.0, doc="maximum ICU length of stay; 0 = no limit")
+    hours: int = bounded(24, ge=2, doc="trajectory length: the first `hours` hours after INTIME")
+
+
+@dataclass
+class MimicReaderConfig:
+    """Streaming of CHARTEVENTS / LABEVENTS."""
+
+    memory_limit_mb: int = bounded(3000, ge=64, doc="peak memory bound of the extraction (fits a 16 GB laptop)")
+    lab_hours_before: float = bounded(6.0, ge=0.0, doc="labs this many hours before INTIME count as hour 0")
+
+
+@dataclass
+class MimicFeaturesConfig:
+    """Observation windows."""
+
+    window: int = bounded(4, ge=1, doc="hours concatenated into one observation (4 x 52 = 208)")
+    padding: str = bounded("repeat_first", choices=("repeat_first", "zeros", "drop"),
+                           doc="hours before hour 0 of the window: repeat hour 0, the training mean (0), or "
+                               "start each trajectory at hour window-1")
+
+
+@dataclass
+class MimicEnvironmentsConfig:
+    """Three disjoint random patient sets and their spurious channels."""
+
+    sizes: list[int] = bounded([2000, 2000, 2000], doc="patients in training env 0, training env 1, test env")
+    train_p: list[float] = bounded([0.1, 0.2], doc="P(channel = action) in each training environment")
+    test_p: float = bounded(0.8, ge=0.0, le=1.0, doc="P(channel = action) in the test environment")
+    n_channels: int = bounded(20, ge=0, doc="spurious channels appended to every observation")
+    otherwise: str = bounded("opposite", choices=("opposite", "random"),
+                             doc="a channel not equal to the action is the opposite action or a fair random bit")
+    on_too_few: str = bounded("shrink", choices=("shrink", "error"),
+                              doc="cohort smaller than sum(sizes): shrink the sizes proportionally (warning) or stop")
+    seed: int = bounded(0, ge=0)
+
+
+@dataclass
+class MimicEvaluateConfig:
+    """Stage `mimic_evaluate`: metrics on every step of the test environment."""
+
+    average_precision: str = bounded("macro", choices=("macro", "positive"),
+                                     doc="AP averaged over both classes (released code) or of the ventilated class")
+
+
+@dataclass
+class MimicConfig:
+    """The healthcare experiment (appendix E.1): extraction, environments and members."""
+
+    source: str = bounded("data/mimic/synthetic", doc="folder of MIMIC-III v1.4 tables (default: the synthetic one)")
+    methods: list[str] = bounded(["bc", "bc_irm", "icil"], doc="methods trained (keys of `methods`)")
+    repetitions: int = bounded(10, ge=1)
+    synthetic: MimicSyntheticConfig = field(default_factory=MimicSyntheticConfig)
+    cohort: MimicCohortConfig = field(default_factory=MimicCohortConfig)
+    reader: MimicReaderConfig = field(default_factory=MimicReaderConfig)
+    features: MimicFeaturesConfig = field(default_factory=MimicFeaturesConfig)
+    environments: MimicEnvironmentsConfig = field(default_factory=MimicEnvironmentsConfig)
+    evaluate: MimicEvaluateConfig = field(default_factory=MimicEvaluateConfig)
+    paper_icil: dict[str, float] = field(default_factory=lambda: {"accuracy": 0.855, "roc_auc": 0.856,
+                                                                  "average_precision": 0.789})
+
+
+@dataclass
 class RuntimeConfig:
     """Where to run. Never changes results, so no stage lists it as a DVC param."""
 
@@ -284,6 +367,8 @@ SECTIONS: dict[str, type] = {
     "train": TrainConfig,
     "ebm": EBMConfig,
     "ebm_mimic": EBMConfig,
+    "mimic": MimicConfig,
+    "mimic_train": TrainConfig,
     "evaluate": EvaluateConfig,
     "report": ReportConfig,
     "studies": StudiesConfig,
@@ -310,6 +395,8 @@ class Params:
     train: TrainConfig
     ebm: EBMConfig
     ebm_mimic: EBMConfig
+    mimic: MimicConfig
+    mimic_train: TrainConfig
     methods: dict[str, Any]
     evaluate: EvaluateConfig
     report: ReportConfig
@@ -383,5 +470,16 @@ def _cross_check(p: Params) -> None:
     if p.train.batch_size % n_envs:
         raise ConfigError(f"params.yaml key 'train.batch_size': {p.train.batch_size} is not divisible by "
                           f"the {n_envs} training environments")
+    for i, method in enumerate(p.mimic.methods):
+        if method not in p.methods:
+            raise ConfigError(f"params.yaml key 'mimic.methods[{i}]': {method!r} has no section under 'methods'")
+    envs = p.mimic.environments
+    if len(envs.sizes) != 3 or min(envs.sizes) < 1:
+        raise ConfigError(f"params.yaml key 'mimic.environments.sizes': need 3 sizes >= 1, got {envs.sizes}")
+    if len(envs.train_p) != 2 or not all(0.0 <= q <= 1.0 for q in envs.train_p):
+        raise ConfigError(f"params.yaml key 'mimic.environments.train_p': need 2 probabilities, got {envs.train_p}")
+    if p.mimic_train.batch_size % 2:
+        raise ConfigError(f"params.yaml key 'mimic_train.batch_size': {p.mimic_train.batch_size} is not divisible "
+                          "by the 2 training environments")
     if p.spurious.test_factor_low > p.spurious.test_factor_high:
         raise ConfigError("params.yaml key 'spurious.test_factor_low': greater than test_factor_high")

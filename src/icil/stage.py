@@ -17,6 +17,7 @@ import torch
 from icil.config import ConfigError, Params, load_params
 
 if TYPE_CHECKING:
+    from icil.data.demos import Demonstrations
     from icil.experts import ExpertPolicy
 
 
@@ -39,6 +40,16 @@ def load_expert(folder: Path) -> "ExpertPolicy":
     try:
         return ExpertPolicy.load(model, vecnorm)
     except (OSError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
+
+
+def load_demos(path: Path) -> Demonstrations:
+    """A demonstration file written by a demos or extract stage; a bad file exits naming it."""
+    from icil.data import demos as demo_io
+
+    try:
+        return demo_io.load(path)
+    except demo_io.DemoFormatError as err:
         raise SystemExit(f"error: {err}") from None
 
 

@@ -12,7 +12,7 @@ import dataclasses
 import os
 import subprocess
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Protocol
@@ -55,6 +55,20 @@ class NullTracker:
 
     def log_children(self, children: list[ChildRun]) -> None:
         pass
+
+
+def training_children(name: Callable[[Any], str], tags: Mapping[str, str], members: list[Any], keys: tuple[str, ...],
+                      history: Mapping[str, np.ndarray], iterations: np.ndarray, failed: np.ndarray) -> list[ChildRun]:
+    """One child run per trained member: its ``keys`` attributes as tags and params, the final
+    value and the curve of every ``history`` metric ([n_points, M]), and its failed flag [M]."""
+    children = []
+    for i, m in enumerate(members):
+        own = {k: getattr(m, k) for k in keys}
+        children.append(ChildRun(name(m), {**tags, **{k: str(v) for k, v in own.items()},
+                                           "failed": str(bool(failed[i])).lower()}, own,
+                                 {f"final_{k}": float(v[-1, i]) for k, v in history.items()},
+                                 {k: (iterations, v[:, i]) for k, v in history.items()}))
+    return children
 
 
 def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:

@@ -1,7 +1,7 @@
 # Overrides merged onto params.yaml for the end-to-end tests: every stage, tiny budgets.
 grid:
   envs: [acrobot, cartpole]
-  methods: [bc, bc_irm, icil]
+  methods: [bc, bc_irm, rcal, rcal_irm, edm, edm_irm, valuedice, valuedice_irm, icil]
   n_traj: [1, 2]
   repetitions: 2
 experts:
@@ -30,6 +30,18 @@ studies:
   ablation_methods: [icil_no_inv]
   noise_n_traj: 1
   noise_sizes: [3, 6]
+mimic:                      # a synthetic cohort of ~70 stays in the demo's file style
+  methods: [bc, icil]
+  repetitions: 2
+  synthetic: {n_subjects: 80, file_style: lower_csv}
+  environments: {sizes: [20, 20, 20]}
+mimic_train:
+  iterations: 60
+  log_every: 20
+ebm_mimic:
+  iterations: 10
+  langevin_steps: 5
+  buffer_size: 200
 runtime:
   workers: 1
   progress: false

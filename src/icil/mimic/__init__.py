@@ -1,0 +1,1 @@
+"""MIMIC-III v1.4: reading, cohort, ventilation label, covariates, environments, synthetic cohort."""
