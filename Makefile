@@ -31,3 +31,4 @@ ui: install
 bench: install
 	python benchmarks/train_throughput.py
 	python benchmarks/rollout_speed.py
+	python benchmarks/mimic_memory.py
