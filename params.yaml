@@ -180,7 +180,7 @@ studies:                    # appendix F
   noise_env: cartpole       # Figure 7: the number of noise variables at one N_traj
   noise_n_traj: 5
   noise_sizes: [3, 6, 9, 12]
-  noise_methods: [bc, icil]   # the paper also has EDM: add it here (its four cells take ~15 min)
+  noise_methods: [bc, edm, icil]   # as in the paper
 
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:
