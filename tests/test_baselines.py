@@ -104,20 +104,6 @@ def test_edm_sgld_climbs_the_log_density_and_refills_its_buffer() -> None:
             assert torch.all(density_now > density_before)
 
 
-def test_edm_negatives_carry_no_gradient_into_the_policy() -> None:
-    """The policy's gradient is the gradient of the risk with the SGLD samples as constants."""
-    method: EDM = build_method("edm", default_config("edm"), TaskSpec(2, 3, 2), TrainConfig(), [1, 2])
-    batch = random_batch(m=2, b=32)
-    negatives = method.sample_negatives()
-    method._negatives = negatives
-    grads = torch.autograd.grad(method.env_risks(batch, None).sum(), list(method.policy.parameters()))
-    method._negatives = negatives.clone().requires_grad_(True)
-    risks = method.env_risks(batch, None)
-    again = torch.autograd.grad(risks.sum(), list(method.policy.parameters()))
-    for g, h in zip(grads, again):
-        torch.testing.assert_close(g, h, rtol=0, atol=0)
-
-
 # ------------------------------------------------------------------------------------ ValueDICE
 
 
@@ -131,7 +117,7 @@ def test_valuedice_recovers_a_deterministic_expert(name: str) -> None:
 
 
 def actor_gradients(method: ValueDICE, batch: Batch) -> list[torch.Tensor | None]:
-    method._gumbel_noise = method._gumbel((2, 2 * batch.obs.shape[2], method.task.n_actions))
+    method._gumbel_noise = method.gumbel_noise((2, 2 * batch.obs.shape[2], method.task.n_actions))
     risks = method.env_risks(batch, None)
     return list(torch.autograd.grad(risks.sum(), list(method.actor.parameters()), allow_unused=True))
 

@@ -46,6 +46,13 @@ class Batch:
                 self.next_obs.reshape(m, e * b, d))
 
 
+def straight_through_gumbel(logits: torch.Tensor, gumbel: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Straight-through Gumbel-softmax: one-hot forward, softmax gradient. [..., A] -> [..., A]."""
+    soft = torch.softmax((logits + gumbel) / temperature, -1)
+    hard = torch.nn.functional.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
+    return hard + soft - soft.detach()
+
+
 def adam(params, lr: float) -> torch.optim.Adam:
     """Adam over member-batched parameters: elementwise, so exactly M independent Adams.
 
@@ -91,6 +98,11 @@ class Method(nn.Module, ABC):
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         """One update of every member. Returns detached per-member metrics [M]; key "loss" is required."""
 
+    def gumbel_noise(self, shape: tuple[int, ...]) -> torch.Tensor:
+        """Standard Gumbel noise [M, *shape] from each member's own generator."""
+        u = torch.stack([torch.rand(shape, generator=gen) for gen in self.generators])
+        return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
+
     @torch.inference_mode()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """Greedy actions: obs [M, B, D] -> int64 [M, B]."""
@@ -123,15 +135,17 @@ class RiskMethod(Method):
             self._optimisers = [adam(self.parameters(), self.train_cfg.learning_rate)]
         return self._optimisers
 
-    def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
+    def risk_objective(self, batch: Batch, iteration: int) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """``sum_e R_e`` (or IRMv1's objective) per member [M], the risks [M, E] and IRM metrics."""
         if self.irm is None:
             risks = self.env_risks(batch, None)
-            loss = risks.sum(1)
-            metrics = {}
-        else:
-            loss, risks, penalty = irmv1_objective(lambda w: self.env_risks(batch, w), self.irm, iteration,
-                                                   self.n_members, self.task.n_envs)
-            metrics = {"irm_penalty": penalty.detach().sum(1)}
+            return risks.sum(1), risks, {}
+        loss, risks, penalty = irmv1_objective(lambda w: self.env_risks(batch, w), self.irm, iteration,
+                                               self.n_members, self.task.n_envs)
+        return loss, risks, {"irm_penalty": penalty.detach().sum(1)}
+
+    def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
+        loss, risks, metrics = self.risk_objective(batch, iteration)
         extras = self.extra_loss(batch)
         for term in extras.values():
             loss = loss + term

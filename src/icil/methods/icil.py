@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from icil.config import TrainConfig, bounded
-from icil.methods.base import Batch, Method, TaskSpec, adam
+from icil.methods.base import Batch, Method, TaskSpec, adam, straight_through_gumbel
 from icil.nn.batched import BatchedMLP
 
 ROUTES: dict[str, tuple[str, ...]] = {
@@ -103,11 +103,6 @@ class ICIL(Method):
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.policy(self.phi(obs))
 
-    def _gumbel(self, shape: torch.Size) -> torch.Tensor:
-        """Standard Gumbel noise [M, ...] from each member's own generator."""
-        u = torch.stack([torch.rand(shape[1:], generator=gen) for gen in self.generators])
-        return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
-
     def _permutation(self, n: int) -> torch.Tensor:
         return torch.stack([torch.randperm(n, generator=gen) for gen in self.generators])
 
@@ -148,9 +143,7 @@ class ICIL(Method):
         logits = self.policy(s)
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
         with torch.set_grad_enabled(not cfg.released_code):
-            soft = torch.softmax((logits + self._gumbel(logits.shape)) / cfg.gumbel_temperature, -1)
-            hard = F.one_hot(soft.argmax(-1), self.task.n_actions).float()
-            sampled = hard + soft - soft.detach()  # straight-through Gumbel-softmax
+            sampled = straight_through_gumbel(logits, self.gumbel_noise(tuple(logits.shape[1:])), cfg.gumbel_temperature)
             energy = self.energy_model(self._next_obs(s, eta, sampled)).mean(1)
         return {"inv": neg_entropy, "dyn": dyn, "mi": mi, "pi": ce.reshape(m, -1).mean(1), "energy": energy,
                 "classifier": classifier.reshape(m, -1).mean(1)}

@@ -27,8 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from icil.config import IRMConfig, TrainConfig, bounded
-from icil.methods.base import Batch, RiskMethod, TaskSpec, adam
-from icil.methods.irm import irmv1_objective
+from icil.methods.base import Batch, RiskMethod, TaskSpec, adam, straight_through_gumbel
 from icil.nn.batched import BatchedLinear, BatchedMLP
 
 
@@ -73,16 +72,9 @@ class ValueDICE(RiskMethod):
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
 
-    def _gumbel(self, shape: tuple[int, ...]) -> torch.Tensor:
-        """Standard Gumbel noise [M, *shape] from each member's own generator."""
-        u = torch.stack([torch.rand(shape, generator=g) for g in self.generators])
-        return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
-
     def sample_actions(self, logits: torch.Tensor, gumbel: torch.Tensor) -> torch.Tensor:
-        """Straight-through Gumbel-softmax: one-hot forward, softmax gradient. [..., A] -> [..., A]."""
-        soft = torch.softmax((logits + gumbel) / self.config.gumbel_temperature, -1)
-        hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
-        return hard + soft - soft.detach()
+        """Straight-through Gumbel-softmax actions [..., A] at the configured temperature."""
+        return straight_through_gumbel(logits, gumbel, self.config.gumbel_temperature)
 
     def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
         """-J_e [M, E]; also keeps the policy's (detached) pairs for nu's gradient penalty."""
@@ -131,16 +123,9 @@ class ValueDICE(RiskMethod):
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         m, e, b, _ = batch.obs.shape
-        self._gumbel_noise = self._gumbel((e, 2 * b, self.task.n_actions))
+        self._gumbel_noise = self.gumbel_noise((e, 2 * b, self.task.n_actions))
         try:
-            if self.irm is None:
-                risks = self.env_risks(batch, None)
-                actor_loss = risks.sum(1)
-                metrics: dict[str, torch.Tensor] = {}
-            else:
-                actor_loss, risks, penalty = irmv1_objective(lambda w: self.env_risks(batch, w), self.irm, iteration,
-                                                             self.n_members, self.task.n_envs)
-                metrics = {"irm_penalty": penalty.detach().sum(1)}
+            actor_loss, risks, metrics = self.risk_objective(batch, iteration)
             orthogonality = self.orthogonality()
             actor_loss = actor_loss + self.config.orthogonal_reg * orthogonality
             gp = self.gradient_penalty()
