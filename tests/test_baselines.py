@@ -146,10 +146,10 @@ def test_valuedice_nu_and_actor_use_their_own_learning_rates() -> None:
     cfg = default_config("valuedice")
     method: ValueDICE = build_method("valuedice", cfg, TASK, TrainConfig(), [1, 2])
     actor_opt, nu_opt = method.optimisers()
-    assert actor_opt.param_groups[0]["lr"] == cfg.actor_learning_rate == 1e-5
-    assert nu_opt.param_groups[0]["lr"] == cfg.nu_learning_rate == 1e-3
-    assert {id(p) for p in actor_opt.param_groups[0]["params"]} == {id(p) for p in method.actor.parameters()}
-    assert {id(p) for p in nu_opt.param_groups[0]["params"]} == {id(p) for p in method.nu.parameters()}
+    assert actor_opt.lr == cfg.actor_learning_rate == 1e-5
+    assert nu_opt.lr == cfg.nu_learning_rate == 1e-3
+    assert {id(p) for p in actor_opt.params} == {id(p) for p in method.actor.parameters()}
+    assert {id(p) for p in nu_opt.params} == {id(p) for p in method.nu.parameters()}
 
 
 def test_diverging_sgld_stops_the_run_naming_method_member_and_iteration(cartpole_demos: Path) -> None:

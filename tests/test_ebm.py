@@ -21,7 +21,7 @@ from icil.ebm import (
 )
 from icil.training import Member, MemberData
 
-MEMBERS = [Member(1, 0, 31), Member(3, 0, 32), Member(2, 1, 33)]
+MEMBERS = [Member(1, 0, 31), Member(3, 0, 32), Member(2, 1, 33), Member(1, 1, 34)]
 CFG = EBMConfig(iterations=40, langevin_steps=20, buffer_size=500)
 
 
@@ -37,10 +37,11 @@ def trained(demos_path: Path, members: list[Member], cfg: EBMConfig = CFG) -> PC
 
 
 def test_members_do_not_depend_on_their_batch(cartpole_demos: Path) -> None:
+    """Bit for bit: members 2 and 3 among four equal the same two fitted as a pair."""
     together = trained(cartpole_demos, MEMBERS).model.state_dict()
-    alone = trained(cartpole_demos, MEMBERS[2:]).model.state_dict()
+    pair = trained(cartpole_demos, MEMBERS[2:]).model.state_dict()
     for key, value in together.items():
-        torch.testing.assert_close(value[2], alone[key][0], rtol=1e-5, atol=1e-6)
+        assert torch.equal(value[2:], pair[key]), key
 
 
 def test_training_is_deterministic(cartpole_demos: Path) -> None:
@@ -74,7 +75,7 @@ def test_checkpoint_selects_members_by_seed(cartpole_demos: Path, tmp_path: Path
     picked = load_energy(path, [33, 31])
     x = torch.randn(2, 5, trainer.data.shape[-1])
     with torch.no_grad():
-        full = trainer.model(torch.stack([x[1], torch.zeros_like(x[0]), x[0]]))
+        full = trainer.model(torch.stack([x[1], torch.zeros_like(x[0]), x[0], torch.zeros_like(x[0])]))
         torch.testing.assert_close(picked(x), torch.stack([full[2], full[0]]))
     with pytest.raises(ValueError, match="seed 99"):
         load_energy(path, [99])
@@ -88,6 +89,6 @@ def test_worker_split_does_not_change_results(cartpole_demos: Path) -> None:
     cfg = EBMConfig(iterations=10, langevin_steps=5, buffer_size=200)
     single, split = fit_members(data, counts, cfg, seeds), fit_parallel(data, counts, cfg, seeds, workers=2)
     for key, value in single.state_dict.items():
-        torch.testing.assert_close(value, split.state_dict[key], rtol=1e-5, atol=1e-6)
+        assert torch.equal(value, split.state_dict[key]), key
     for key, value in single.diagnostics.items():
-        np.testing.assert_allclose(value, split.diagnostics[key], rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(value, split.diagnostics[key])

@@ -45,20 +45,14 @@ MEMBERS = TEST_MEMBERS[:4]
 
 @pytest.mark.parametrize("name", ALL_METHODS)
 def test_members_do_not_depend_on_their_batch(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
-    # Few iterations: Adam divides by tiny gradients, so float rounding of differently shaped
-    # batched matmuls grows over a long run without any member depending on another.
-    together = train_members(job(name, cartpole_demos, MEMBERS, cartpole_energy, iterations=20))
-    alone = [train_members(job(name, cartpole_demos, [m], cartpole_energy, iterations=20))
-             for m in (MEMBERS[0], MEMBERS[3])]
-    loose = build_method(name, default_config(name), TaskSpec(7, 2, 2), TrainConfig(), [0]).rounding_sensitive()
-    for position, single in zip((0, 3), alone):
+    """Bit for bit: members 0 and 3 trained among four equal the same members trained as a pair in
+    the other order (groups of one are never formed, see icil.nn.groups)."""
+    together = train_members(job(name, cartpole_demos, MEMBERS, cartpole_energy))
+    pair = train_members(job(name, cartpole_demos, [MEMBERS[3], MEMBERS[0]], cartpole_energy))
+    for position, in_pair in ((0, 1), (3, 0)):
         for key, value in together.state_dict.items():
-            if key.startswith(loose):
-                torch.testing.assert_close(value[position], single.state_dict[key][0], rtol=0, atol=0.05)
-                continue
-            torch.testing.assert_close(value[position], single.state_dict[key][0], rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(together.history["loss"][:, position], single.history["loss"][:, 0],
-                                   rtol=1e-4, atol=1e-5)
+            assert torch.equal(value[position], pair.state_dict[key][in_pair]), key
+        assert np.array_equal(together.history["loss"][:, position], pair.history["loss"][:, in_pair])
 
 
 @pytest.mark.parametrize("name", ALL_METHODS)
@@ -111,6 +105,31 @@ def test_policy_logits_shape_and_every_parameter_learns(name: str) -> None:
     assert metrics["loss"].shape == (3,)
     for key, value in method.named_parameters():
         assert not torch.equal(before[key], value.detach()), f"{name}: {key} was not updated"
+
+
+def tiny(name: str) -> Method:
+    return with_energy(build_method(name, default_config(name), TaskSpec(7, 3, 2), TrainConfig(), [1, 2, 3]))
+
+
+SKIPS_NEXT_OBS = [name for name in ALL_METHODS if not tiny(name).uses_next_obs]
+
+
+def test_bc_and_edm_declare_that_they_skip_next_obs() -> None:
+    assert set(SKIPS_NEXT_OBS) == {"bc", "bc_irm", "edm", "edm_irm"}
+
+
+@pytest.mark.parametrize("name", SKIPS_NEXT_OBS)
+def test_a_method_without_next_obs_trains_the_same(name: str) -> None:
+    """``uses_next_obs`` False lets the sampler skip the gather: a batch without next_obs gives the
+    identical step."""
+    obs = torch.randn(3, 2, 8, 7)
+    actions = torch.randint(0, 3, (3, 2, 8))
+    with_next, without = tiny(name), tiny(name)
+    for it in range(3):
+        with_next.train_step(Batch(obs, actions, torch.randn(3, 2, 8, 7)), it)
+        without.train_step(Batch(obs, actions, None), it)
+    for key, value in with_next.state_dict().items():
+        assert torch.equal(value, without.state_dict()[key]), key
 
 
 def test_bc_recovers_the_expert_action_distribution() -> None:

@@ -13,7 +13,8 @@ from icil.config import TrainConfig, parse_section
 from icil.data import demos as demo_io
 from icil.methods.base import TaskSpec
 from icil.methods.bc import BCConfig
-from icil.methods.registry import build_method, method_schema, registered_methods
+from icil.methods.registry import method_schema, registered_methods
+from icil.nn.groups import member_groups
 from icil.training import (
     Member,
     MemberData,
@@ -63,23 +64,32 @@ def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
 
 @pytest.mark.parametrize("name", registered_methods())
 def test_worker_split_does_not_change_results(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
-    base = bc_job(cartpole_demos, MEMBERS)
+    members = TEST_MEMBERS[3:]
+    assert len(split_members(members, 2)) == 2
+    base = bc_job(cartpole_demos, members)
     config = parse_section({}, method_schema(name, name), name)
     job = TrainJob(**{**base.__dict__, "method": name, "method_config": config, "energy_path": cartpole_energy,
                       "train": TrainConfig(iterations=20, log_every=10)})
     single = train_members(job)
     split = train_parallel(job, workers=2)
-    assert [m.seed for m in split.members] == [m.seed for m in MEMBERS]
-    loose = build_method(name, config, job.task, job.train, [0]).rounding_sensitive()
+    assert [m.seed for m in split.members] == [m.seed for m in members]
     for key, value in single.state_dict.items():
-        if not key.startswith(loose):
-            torch.testing.assert_close(value, split.state_dict[key], rtol=1e-4, atol=1e-5)
+        assert torch.equal(value, split.state_dict[key]), key
+    assert all(np.array_equal(single.history[k], split.history[k]) for k in single.history)
 
 
 def test_split_members_keeps_order() -> None:
     groups = split_members(MEMBERS * 3, 2)
     assert [m for g in groups for m in g] == MEMBERS * 3 and len(groups) == 2
     assert len(split_members(MEMBERS[:1], 4)) == 1
+
+
+def test_no_worker_gets_a_single_member() -> None:
+    """bmm over one matrix rounds differently (icil.nn.groups): groups of one are never formed."""
+    assert [len(g) for g in member_groups(5, 4)] == [3, 2]
+    assert [len(g) for g in member_groups(50, 64)] == [2] * 25
+    assert [len(g) for g in member_groups(3, 2)] == [3]
+    assert [len(g) for g in member_groups(1, 8)] == [1]
 
 
 def test_nonfinite_loss_stops_with_the_member_named(cartpole_demos: Path) -> None:

@@ -23,6 +23,7 @@ import torch
 from icil.config import EBMConfig
 from icil.methods.base import adam
 from icil.nn.batched import BatchedMLP, member_generators
+from icil.nn.groups import member_groups
 from icil.seeding import derive_seed
 
 if TYPE_CHECKING:
@@ -234,9 +235,7 @@ def fit_parallel(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    import numpy as np
-
-    groups = [g for g in np.array_split(np.arange(len(seeds)), max(1, min(workers, len(seeds)))) if len(g)]
+    groups = member_groups(len(seeds), workers)
     if len(groups) == 1:
         return fit_members(data, counts, cfg, seeds, progress, label)
     args = [(data[g].clone(), counts[g].clone(), cfg, [seeds[i] for i in g], progress, label) for g in groups]

@@ -24,6 +24,7 @@ from icil.data import demos as demo_io
 from icil.ebm import load_energy
 from icil.methods.base import Batch, Method, TaskSpec
 from icil.methods.registry import build_method
+from icil.nn.groups import member_groups
 from icil.seeding import derive_seed
 
 INDEX_CHUNK = 256
@@ -80,11 +81,14 @@ class MemberData:
 
 
 class MinibatchSampler:
-    """Uniform minibatch indices per member and environment, from each member's own generator."""
+    """Uniform minibatch indices per member and environment, from each member's own generator.
 
-    def __init__(self, data: MemberData, members: list[Member], per_env: int):
+    ``with_next`` False leaves ``Batch.next_obs`` None (for methods that never read it)."""
+
+    def __init__(self, data: MemberData, members: list[Member], per_env: int, with_next: bool = True):
         self.data = data
         self.per_env = per_env
+        self.with_next = with_next
         self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
         m, e, n_max, d = data.obs.shape
         self.flat_obs = data.obs.reshape(m * e * n_max, d)
@@ -111,7 +115,7 @@ class MinibatchSampler:
         d = self.flat_obs.shape[1]
         return Batch(self.flat_obs.index_select(0, index).reshape(m, e, b, d),
                      self.flat_act.index_select(0, index).reshape(m, e, b),
-                     self.flat_next.index_select(0, index).reshape(m, e, b, d))
+                     self.flat_next.index_select(0, index).reshape(m, e, b, d) if self.with_next else None)
 
 
 @dataclass
@@ -162,7 +166,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
         if job.energy_path is None:
             raise ValueError(f"method {job.method!r} needs the energy model of the `ebm` stage")
         method.set_energy_model(load_energy(job.energy_path, [m.seed for m in job.members]))
-    sampler = MinibatchSampler(data, job.members, job.train.batch_size // job.task.n_envs)
+    sampler = MinibatchSampler(data, job.members, job.train.batch_size // job.task.n_envs, method.uses_next_obs)
     n = len(job.members)
     failed_at = np.full(n, -1, np.int64)
     sums: dict[str, torch.Tensor] = {}
@@ -210,9 +214,9 @@ def _handle_nonfinite(job: TrainJob, bad: np.ndarray, failed_at: np.ndarray, ite
 
 
 def split_members(members: list[Member], workers: int) -> list[list[Member]]:
-    """Contiguous, near-equal groups of members, one per worker (fewer if there are few members)."""
-    workers = max(1, min(workers, len(members)))
-    return [list(g) for g in np.array_split(np.array(members, dtype=object), workers) if len(g)]
+    """Contiguous, near-equal groups of members, one per worker (fewer if there are few members;
+    never a group of one, see :mod:`icil.nn.groups`)."""
+    return [[members[i] for i in g] for g in member_groups(len(members), workers)]
 
 
 def merge_results(parts: list[TrainResult]) -> TrainResult:

@@ -17,6 +17,7 @@ from torch import nn
 from icil.config import IRMConfig, TrainConfig
 from icil.methods.irm import irmv1_objective
 from icil.nn.batched import member_generators
+from icil.nn.optim import MemberAdam
 
 
 @dataclass(frozen=True)
@@ -32,18 +33,19 @@ class TaskSpec:
 class Batch:
     """One minibatch per member, stratified over training environments.
 
-    obs: float32 [M, E, b, D]; actions: int64 [M, E, b]; next_obs: float32 [M, E, b, D].
+    obs: float32 [M, E, b, D]; actions: int64 [M, E, b]; next_obs: float32 [M, E, b, D], or None
+    for a method that does not read it (``Method.uses_next_obs`` False).
     """
 
     obs: torch.Tensor
     actions: torch.Tensor
-    next_obs: torch.Tensor
+    next_obs: torch.Tensor | None
 
-    def flat(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The batch with environments merged: [M, E*b, D], [M, E*b], [M, E*b, D]."""
+    def flat(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The batch with environments merged: [M, E*b, D], [M, E*b], [M, E*b, D] (or None)."""
         m, e, b, d = self.obs.shape
         return (self.obs.reshape(m, e * b, d), self.actions.reshape(m, e * b),
-                self.next_obs.reshape(m, e * b, d))
+                None if self.next_obs is None else self.next_obs.reshape(m, e * b, d))
 
 
 def straight_through_gumbel(logits: torch.Tensor, gumbel: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -53,12 +55,10 @@ def straight_through_gumbel(logits: torch.Tensor, gumbel: torch.Tensor, temperat
     return hard + soft - soft.detach()
 
 
-def adam(params, lr: float) -> torch.optim.Adam:
-    """Adam over member-batched parameters: elementwise, so exactly M independent Adams.
-
-    The fused kernel does one pass per tensor instead of a dozen (3x faster on these shapes).
-    """
-    return torch.optim.Adam(params, lr=lr, fused=True)
+def adam(params, lr: float) -> MemberAdam:
+    """Adam over member-batched parameters: elementwise, so exactly M independent Adams, and
+    bit-identical whichever members share the batch (:class:`icil.nn.optim.MemberAdam`)."""
+    return MemberAdam(params, lr)
 
 
 class Method(nn.Module, ABC):
@@ -71,6 +71,8 @@ class Method(nn.Module, ABC):
     name: str = ""
     needs_energy_model: bool = False
     """True if the method scores predictions with the `ebm` stage's energy model (``set_energy_model``)."""
+    uses_next_obs: bool = True
+    """False if the method never reads ``Batch.next_obs``: the sampler then skips gathering it."""
 
     def __init__(self, task: TaskSpec, train: TrainConfig, config: Any, seeds: list[int]):
         super().__init__()
@@ -83,12 +85,6 @@ class Method(nn.Module, ABC):
     @property
     def n_members(self) -> int:
         return len(self.seeds)
-
-    def rounding_sensitive(self) -> tuple[str, ...]:
-        """State-dict key prefixes whose gradients are dominated by float rounding (a difference of
-        nearly equal terms), so that Adam turns rounding into visible steps; their values agree
-        across batch compositions only loosely. None for most methods."""
-        return ()
 
     @abstractmethod
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
@@ -130,7 +126,7 @@ class RiskMethod(Method):
         """Terms outside the per-environment risk (per member [M]); none by default."""
         return {}
 
-    def optimisers(self) -> list[torch.optim.Optimizer]:
+    def optimisers(self) -> list[MemberAdam]:
         if not hasattr(self, "_optimisers"):
             self._optimisers = [adam(self.parameters(), self.train_cfg.learning_rate)]
         return self._optimisers

@@ -22,6 +22,7 @@ class BC(RiskMethod):
     """R_e = mean cross entropy of pi(.|x) on environment e's expert actions."""
 
     name = "bc"
+    uses_next_obs = False
 
     def __init__(self, task: TaskSpec, train: TrainConfig, config: Any, seeds: list[int],
                  irm: IRMConfig | None = None):

@@ -41,6 +41,7 @@ class EDM(RiskMethod):
     samples (training state only: not saved with the weights)."""
 
     name = "edm"
+    uses_next_obs = False
 
     def __init__(self, task: TaskSpec, train: TrainConfig, config: EDMConfig, seeds: list[int],
                  irm: IRMConfig | None = None):

@@ -84,11 +84,6 @@ class ICIL(Method):
             self.optimisers = [adam(rep + groups["policy"], lr)]
         self.optimisers += [adam(groups["c_s"], lr), adam(groups["mine"], config.mine_learning_rate)]
 
-    def rounding_sensitive(self) -> tuple[str, ...]:
-        """MINE's T: its gradient is E_joint[grad T] - E_marginal[grad T], two nearly equal means
-        while s and eta are nearly independent (and exactly 0 for its output bias)."""
-        return ("mine.",)
-
     def groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameter groups by the names used in :data:`ROUTES`."""
         return {name: list(getattr(self, name).parameters())
@@ -117,9 +112,9 @@ class ICIL(Method):
 
     def _mi(self, s: torch.Tensor, eta: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
         """MINE's Donsker-Varadhan bound per member: mean T(s, eta) - log mean exp T(s, eta[perm])."""
-        joint = self.mine(torch.cat([s, eta], -1)).squeeze(-1)
         shuffled = torch.gather(eta, 1, perm.unsqueeze(-1).expand_as(eta))
-        marginal = self.mine(torch.cat([s, shuffled], -1)).squeeze(-1)
+        pairs = torch.cat([torch.cat([s, eta], -1), torch.cat([s, shuffled], -1)], 1)  # one pass for both
+        joint, marginal = self.mine(pairs).squeeze(-1).split(s.shape[1], 1)
         return joint.mean(1) - (torch.logsumexp(marginal, 1) - torch.log(torch.tensor(float(marginal.shape[1]))))
 
     def loss_terms(self, batch: Batch) -> dict[str, torch.Tensor]:

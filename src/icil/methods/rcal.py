@@ -31,6 +31,7 @@ class RCAL(BC):
     BC's policy network holds the Q-values."""
 
     name = "rcal"
+    uses_next_obs = True
 
     def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
         m, e, b, d = batch.obs.shape

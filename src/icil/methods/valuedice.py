@@ -29,6 +29,7 @@ from torch import nn
 from icil.config import IRMConfig, TrainConfig, bounded
 from icil.methods.base import Batch, RiskMethod, TaskSpec, adam, straight_through_gumbel
 from icil.nn.batched import BatchedLinear, BatchedMLP
+from icil.nn.optim import MemberAdam
 
 
 @dataclass
@@ -58,16 +59,11 @@ class ValueDICE(RiskMethod):
         self._gumbel_noise: torch.Tensor | None = None
         self._penalty_points: torch.Tensor | None = None
 
-    def optimisers(self) -> list[torch.optim.Optimizer]:
+    def optimisers(self) -> list[MemberAdam]:
         if not hasattr(self, "_optimisers"):
             self._optimisers = [adam(self.actor.parameters(), self.config.actor_learning_rate),
                                 adam(self.nu.parameters(), self.config.nu_learning_rate)]
         return self._optimisers
-
-    def rounding_sensitive(self) -> tuple[str, ...]:
-        """nu: its gradient is a difference of nearly equal means (the expert pairs against the
-        discounted next pairs and the initial pairs), which Adam normalises into visible steps."""
-        return ("nu.",)
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
