@@ -137,7 +137,7 @@ class PCDTrainer:
         e_neg = self.model.energy_scaled(negatives)
         loss = (e_pos.mean(1) - e_neg.mean(1)
                 + cfg.reg_weight * (e_pos.pow(2).mean(1) + e_neg.pow(2).mean(1)))
-        self.opt.zero_grad(set_to_none=True)
+        self.opt.zero_grad()
         loss.sum().backward()
         if cfg.grad_clip > 0:
             clip_grad_norm_per_member(list(self.model.parameters()), cfg.grad_clip)

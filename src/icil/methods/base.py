@@ -146,7 +146,7 @@ class RiskMethod(Method):
         for term in extras.values():
             loss = loss + term
         for opt in self.optimisers():
-            opt.zero_grad(set_to_none=True)
+            opt.zero_grad()
         loss.sum().backward()
         for opt in self.optimisers():
             opt.step()

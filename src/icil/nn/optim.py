@@ -43,9 +43,10 @@ class MemberAdam:
     def lr(self) -> float:
         return self.adam.param_groups[0]["lr"]
 
-    def zero_grad(self, set_to_none: bool = True) -> None:
+    def zero_grad(self) -> None:
+        """Drop every gradient."""
         for p in self.params:
-            p.grad = None if set_to_none else (p.grad.zero_() if p.grad is not None else None)
+            p.grad = None
 
     @torch.no_grad()
     def step(self) -> None:
