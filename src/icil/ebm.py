@@ -226,7 +226,8 @@ def fit_members(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds:
     bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [{len(seeds)} members]", disable=not progress,
                mininterval=2.0)
     history = trainer.train(bar)
-    return EnergyFit(trainer.model.state_dict(), history, diagnostics(trainer))
+    state = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}  # not views of the optimiser
+    return EnergyFit(state, history, diagnostics(trainer))
 
 
 def fit_parallel(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int], workers: int,

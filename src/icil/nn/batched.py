@@ -14,6 +14,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from icil.nn.fused import bias_elu
+
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -55,7 +57,9 @@ class BatchedLinear(nn.Module):
 class BatchedMLP(nn.Module):
     """M independent MLPs ``in_dim -> hidden... -> out_dim`` with one activation between layers.
 
-    forward: x [M, B, in_dim] -> [M, B, out_dim].
+    forward: x [M, B, in_dim] -> [M, B, out_dim]. With ``"elu"`` each hidden layer is ``bmm`` then
+    the fused bias + ELU operator (:mod:`icil.nn.fused`): the same function as ``baddbmm`` + ``nn.ELU``
+    up to float rounding, in fewer memory passes.
     """
 
     def __init__(
@@ -78,7 +82,13 @@ class BatchedMLP(nn.Module):
         self.net = nn.Sequential(*layers)
         self.in_dim = in_dim
         self.out_dim = out_dim
+        self.fused_elu = activation == "elu"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        if not self.fused_elu:
+            return self.net(x)
+        *hidden, last = self.net[::2]
+        for layer in hidden:
+            x = bias_elu(torch.bmm(x, layer.weight), layer.bias)
+        return last(x)
 

@@ -1,0 +1,53 @@
+"""The fused bias + ELU operator (``fused_elu.cpp``), compiled on first use.
+
+``bias_elu(z, bias)`` = ``elu(z + bias)`` for z [M, N, H] and bias [M, 1, H] (float32), with its
+own autograd node: the forward and the backward are one memory pass each, where torch's
+``baddbmm`` + ``elu`` take four and evaluate expm1 twice. The build (torch's C++ extension
+loader, g++ and ninja) happens once per machine and source version, in torch's extension cache
+(``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``); later processes only load it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("fused_elu.cpp")
+EXTENSION = "icil_fused_elu"
+CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-fast-math"]
+"""-ffp-contract=off keeps every multiply and add separately rounded (no FMA), so the vector
+width chosen for -march=native does not change results."""
+
+_loaded = False
+
+
+def _ensure_ninja_on_path() -> None:
+    """torch's loader runs ``ninja`` from PATH; the one pip installed sits beside this Python."""
+    if shutil.which("ninja") is None:
+        os.environ["PATH"] = str(Path(sys.executable).parent) + os.pathsep + os.environ.get("PATH", "")
+
+
+def load() -> None:
+    """Build (first time only) and load the operator ``torch.ops.icil.bias_elu``."""
+    global _loaded
+    if _loaded:
+        return
+    from torch.utils.cpp_extension import load as load_extension
+
+    _ensure_ninja_on_path()
+    try:
+        load_extension(name=EXTENSION, sources=[str(SOURCE)], extra_cflags=CFLAGS, is_python_module=False,
+                       verbose=False)
+    except (RuntimeError, OSError) as err:
+        raise RuntimeError(f"could not build the fused ELU kernel {SOURCE} (needs g++ and ninja): {err}") from err
+    _loaded = True
+
+
+def bias_elu(z: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """elu(z + bias): z [M, N, H], bias [M, 1, H] -> [M, N, H] (float32)."""
+    load()
+    return torch.ops.icil.bias_elu(z, bias)
