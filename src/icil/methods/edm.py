@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
 from icil.config import IRMConfig, TrainConfig, bounded
 from icil.methods.base import Batch, RiskMethod, TaskSpec
@@ -100,6 +99,7 @@ class EDM(RiskMethod):
         if logit_scale is not None:
             f = f * logit_scale
         f_pos, f_neg = f[:, :, :b], f[:, :, b:]
-        ce = F.cross_entropy(f_pos.reshape(-1, f.shape[-1]), batch.actions.reshape(-1), reduction="none")
-        rho = f_neg.logsumexp(-1).mean(-1) - f_pos.logsumexp(-1).mean(-1)  # [M, E]
-        return ce.reshape(m, e, b).mean(-1) + rho + rho.pow(2)
+        lse_pos = f_pos.logsumexp(-1)
+        ce = lse_pos - f_pos.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # cross entropy, sharing the logsumexp
+        rho = f_neg.logsumexp(-1).mean(-1) - lse_pos.mean(-1)  # [M, E]
+        return ce.mean(-1) + rho + rho.pow(2)

@@ -128,10 +128,10 @@ class ICIL(Method):
         s = self.phi(obs)
         eta = [mu(batch.obs[:, i]) for i, mu in enumerate(self.mu)]
         env_logits = self.c_s(s)
-        log_probs = torch.log_softmax(env_logits, -1)
+        log_probs = env_logits - env_logits.logsumexp(-1, keepdim=True)
         neg_entropy = (log_probs.exp() * log_probs).sum(-1).mean(1)
         env_ids = torch.arange(e).repeat_interleave(b).expand(m, -1)
-        classifier = F.cross_entropy(env_logits.reshape(-1, e), env_ids.reshape(-1), reduction="none")
+        classifier = -log_probs.gather(-1, env_ids.unsqueeze(-1)).squeeze(-1)  # its cross entropy
         onehot = F.one_hot(actions, self.task.n_actions).float()
         dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).sum(-1).mean(1)
         mi = self._mi(s, torch.cat(eta, 1), self._permutation(e * b))
@@ -141,7 +141,7 @@ class ICIL(Method):
             sampled = straight_through_gumbel(logits, self.gumbel_noise(tuple(logits.shape[1:])), cfg.gumbel_temperature)
             energy = self.energy_model(self._next_obs(s, eta, sampled)).mean(1)
         return {"inv": neg_entropy, "dyn": dyn, "mi": mi, "pi": ce.reshape(m, -1).mean(1), "energy": energy,
-                "classifier": classifier.reshape(m, -1).mean(1)}
+                "classifier": classifier.mean(1)}
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         metrics = self.compute_gradients(batch)

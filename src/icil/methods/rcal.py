@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
 from icil.config import bounded
 from icil.methods.base import Batch
@@ -40,7 +39,7 @@ class RCAL(BC):
         if logit_scale is not None:
             q_both = q_both * logit_scale
         q, q_next = q_both[:, :, :b], q_both[:, :, b:]
-        ce = F.cross_entropy(q.reshape(-1, q.shape[-1]), batch.actions.reshape(-1), reduction="none")
         q_taken = q.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
+        ce = q.logsumexp(-1) - q_taken  # cross entropy, sharing the gather
         implied_reward = q_taken - self.config.discount * q_next.amax(-1)
-        return ce.reshape(m, e, b).mean(-1) + self.config.sparsity_weight * implied_reward.abs().mean(-1)
+        return ce.mean(-1) + self.config.sparsity_weight * implied_reward.abs().mean(-1)

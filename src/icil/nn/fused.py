@@ -18,9 +18,10 @@ import torch
 
 SOURCE = Path(__file__).with_name("fused_elu.cpp")
 EXTENSION = "icil_fused_elu"
-CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-fast-math"]
-"""-ffp-contract=off keeps every multiply and add separately rounded (no FMA), so the vector
-width chosen for -march=native does not change results."""
+CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-fno-fast-math"]
+"""-ffp-contract=off keeps every multiply and add separately rounded (fused multiply-adds only where
+the source asks for one with std::fma, which rounds once on any CPU), so the vector width that
+-march=native picks does not change results."""
 
 _loaded = False
 

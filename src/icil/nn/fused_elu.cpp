@@ -18,6 +18,7 @@
 #include <bit>
 #include <cmath>
 #include <cstdint>
+#include <tuple>
 
 namespace {
 
@@ -78,19 +79,30 @@ Tensor bias_elu_forward(const Tensor& z_in, const Tensor& bias_in) {
   return y;
 }
 
-// dz = g * (min(y, 0) + 1), with min propagating NaN like torch.clamp_max.
-Tensor elu_backward_from_output(const Tensor& grad_in, const Tensor& y) {
+// dz = g * (min(y, 0) + 1), with min propagating NaN like torch.clamp_max; dbias[m, 0, h] = the sum
+// of dz[m, :, h], accumulated row by row.
+std::tuple<Tensor, Tensor> elu_backward_from_output(const Tensor& grad_in, const Tensor& y) {
   const Tensor grad = grad_in.contiguous();
   Tensor dz = at::empty_like(y);
-  const int64_t n = y.numel();
+  const int64_t members = y.size(0), rows = y.size(1), width = y.size(2);
+  Tensor dbias = at::zeros({members, 1, width}, y.options());
   const float* __restrict__ gp = grad.const_data_ptr<float>();
   const float* __restrict__ yp = y.const_data_ptr<float>();
   float* __restrict__ dp = dz.mutable_data_ptr<float>();
-  for (int64_t i = 0; i < n; ++i) {
-    const float slope = (yp[i] > 0.0f ? 0.0f : yp[i]) + 1.0f;
-    dp[i] = gp[i] * slope;
+  float* __restrict__ bp = dbias.mutable_data_ptr<float>();
+  for (int64_t m = 0; m < members; ++m) {
+    float* __restrict__ db = bp + m * width;
+    for (int64_t i = 0; i < rows; ++i) {
+      const int64_t row = (m * rows + i) * width;
+      for (int64_t h = 0; h < width; ++h) {
+        const float slope = (yp[row + h] > 0.0f ? 0.0f : yp[row + h]) + 1.0f;
+        const float d = gp[row + h] * slope;
+        dp[row + h] = d;
+        db[h] += d;
+      }
+    }
   }
-  return dz;
+  return {dz, dbias};
 }
 
 class BiasELU : public torch::autograd::Function<BiasELU> {
@@ -104,11 +116,14 @@ class BiasELU : public torch::autograd::Function<BiasELU> {
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
     const Tensor y = ctx->get_saved_variables()[0];
-    // With create_graph the same formula in differentiable ops (same roundings), so that second
-    // derivatives flow through y; otherwise the fused loop.
-    const Tensor dz = at::GradMode::is_enabled() ? grads[0] * (y.clamp_max(0) + 1)
-                                                  : elu_backward_from_output(grads[0], y);
-    return {dz, dz.sum(1, /*keepdim=*/true)};
+    if (at::GradMode::is_enabled()) {
+      // create_graph: the same formula in differentiable ops, so that second derivatives flow
+      // through y (dz rounds the same; the bias sum may round differently from the loop's).
+      const Tensor dz = grads[0] * (y.clamp_max(0) + 1);
+      return {dz, dz.sum(1, /*keepdim=*/true)};
+    }
+    auto [dz, dbias] = elu_backward_from_output(grads[0], y);
+    return {dz, dbias};
   }
 };
 
