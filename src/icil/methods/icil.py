@@ -1,7 +1,8 @@
 """Invariant Causal Imitation Learning (appendix C, Algorithm 2), on the member axis.
 
 Networks (each 2 hidden layers of ``train.hidden`` with ELU): causal encoder phi, one noise
-encoder mu_e and one noise dynamics model g_eta_e per training environment, causal dynamics g_s,
+encoder mu_e and one noise dynamics model g_eta_e per training environment (each family held as
+one network with E copies per member, so the E environments' networks run as one), causal dynamics g_s,
 decoder psi(next causal latent, next noise latent) -> next observation, environment classifier
 c_s on phi, MINE statistics network T, and the policy pi on phi.
 
@@ -63,12 +64,12 @@ class ICIL(Method):
         d, a, r, e, h, act = task.obs_dim, task.n_actions, config.rep_size, task.n_envs, train.hidden, train.activation
         g = self.generators
 
-        def mlp(i: int, o: int) -> BatchedMLP:
-            return BatchedMLP(i, o, h, act, g)
+        def mlp(i: int, o: int, copies: int = 1) -> BatchedMLP:
+            return BatchedMLP(i, o, h, act, g, copies)
 
         self.phi = mlp(d, r)
-        self.mu = nn.ModuleList([mlp(d, r) for _ in range(e)])
-        self.g_eta = nn.ModuleList([mlp(r + a, r) for _ in range(e)])
+        self.mu = mlp(d, r, copies=e)  # mu_e is copy e: obs of environment e [M*E, b, D] -> [M*E, b, R]
+        self.g_eta = mlp(r + a, r, copies=e)
         self.g_s = mlp(r + a, r)
         self.psi = mlp(2 * r, d)
         self.c_s = mlp(r, e)
@@ -83,6 +84,9 @@ class ICIL(Method):
         else:
             self.optimisers = [adam(rep + groups["policy"], lr)]
         self.optimisers += [adam(groups["c_s"], lr), adam(groups["mine"], config.mine_learning_rate)]
+        # The two backward passes of compute_gradients: their parameters, fixed once built.
+        self.first_pass = [p for k in ("phi", "g_s", "psi", "mu", "g_eta", "policy") for p in groups[k]]
+        self.second_pass = groups["c_s"] + groups["mine"] + groups["policy"]
 
     def groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameter groups by the names used in :data:`ROUTES`."""
@@ -101,13 +105,12 @@ class ICIL(Method):
     def _permutation(self, n: int) -> torch.Tensor:
         return torch.stack([torch.randperm(n, generator=gen) for gen in self.generators])
 
-    def _next_obs(self, s: torch.Tensor, eta: list[torch.Tensor], onehot: torch.Tensor) -> torch.Tensor:
-        """psi(g_s(s, a), g_eta_e(eta_e, a)): s [M, E*b, R], eta E x [M, b, R], onehot [M, E*b, A]."""
+    def _next_obs(self, s: torch.Tensor, eta: torch.Tensor, onehot: torch.Tensor) -> torch.Tensor:
+        """psi(g_s(s, a), g_eta_e(eta_e, a)): s, eta [M, E*b, R] (environment blocks), onehot [M, E*b, A]."""
         m, n, _ = s.shape
-        b = n // len(eta)
+        e = self.task.n_envs
         next_s = self.g_s(torch.cat([s, onehot], -1))
-        next_eta = torch.cat([g(torch.cat([eta_e, onehot[:, e * b:(e + 1) * b]], -1))
-                              for e, (g, eta_e) in enumerate(zip(self.g_eta, eta))], 1)
+        next_eta = self.g_eta(torch.cat([eta, onehot], -1).reshape(m * e, n // e, -1)).reshape(m, n, -1)
         return self.psi(torch.cat([next_s, next_eta], -1))
 
     def _mi(self, s: torch.Tensor, eta: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
@@ -126,7 +129,7 @@ class ICIL(Method):
         m, e, b, d = batch.obs.shape
         obs, actions, next_obs = batch.flat()
         s = self.phi(obs)
-        eta = [mu(batch.obs[:, i]) for i, mu in enumerate(self.mu)]
+        eta = self.mu(batch.obs.reshape(m * e, b, d)).reshape(m, e * b, -1)  # [M, E*b, R]
         env_logits = self.c_s(s)
         log_probs = env_logits - env_logits.logsumexp(-1, keepdim=True)
         neg_entropy = (log_probs.exp() * log_probs).sum(-1).mean(1)
@@ -134,7 +137,7 @@ class ICIL(Method):
         classifier = -log_probs.gather(-1, env_ids.unsqueeze(-1)).squeeze(-1)  # its cross entropy
         onehot = F.one_hot(actions, self.task.n_actions).float()
         dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).sum(-1).mean(1)
-        mi = self._mi(s, torch.cat(eta, 1), self._permutation(e * b))
+        mi = self._mi(s, eta, self._permutation(e * b))
         logits = self.policy(s)
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
         with torch.set_grad_enabled(not cfg.released_code):
@@ -160,15 +163,13 @@ class ICIL(Method):
         """
         cfg = self.config
         terms = self.loss_terms(batch)
-        groups = self.groups()
         mi_for_rep = terms["mi"].detach() if cfg.released_code else terms["mi"]
         representation = (cfg.w_inv * terms["inv"] + cfg.w_dyn * terms["dyn"] + cfg.w_mi * mi_for_rep
                           + cfg.w_pi * terms["pi"]).sum()
         adversaries = (terms["classifier"] - terms["mi"]).sum()
         if terms["energy"].requires_grad:
             adversaries = adversaries + cfg.w_energy * terms["energy"].sum()
-        first = [p for k in ("phi", "g_s", "psi", "mu", "g_eta", "policy") for p in groups[k]]
-        second = groups["c_s"] + groups["mine"] + groups["policy"]
+        first, second = self.first_pass, self.second_pass
         grads_first = torch.autograd.grad(representation, first, retain_graph=True, allow_unused=True)
         grads_second = torch.autograd.grad(adversaries, second, allow_unused=True)
         for p in first + second:

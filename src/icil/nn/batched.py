@@ -27,21 +27,25 @@ def member_generators(seeds: Sequence[int]) -> list[torch.Generator]:
 class BatchedLinear(nn.Module):
     """M independent affine maps: ``y[m] = x[m] @ weight[m] + bias[m]``.
 
-    weight: [M, in_features, out_features]; bias: [M, 1, out_features].
+    weight: [M, in_features, out_features]; bias: [M, 1, out_features]. With ``copies`` = C > 1
+    each member holds C maps (weight [M, C, in, out], bias [M, C, 1, out]) applied to
+    x [M*C, B, in] (member-major), so that C same-shaped networks of a member run as one.
     Initialised like ``torch.nn.Linear`` (Kaiming-uniform weights, uniform bias), member m from
     its own generator, so a member's initial weights do not depend on the other members.
     """
 
-    def __init__(self, in_features: int, out_features: int, generators: Sequence[torch.Generator]):
+    def __init__(self, in_features: int, out_features: int, generators: Sequence[torch.Generator], copies: int = 1):
         super().__init__()
         self.in_features = in_features
         self.out_features = out_features
+        self.copies = copies
+        shape = (copies,) if copies > 1 else ()
         bound = 1.0 / math.sqrt(in_features)
         weights, biases = [], []
         for gen in generators:
             # nn.Linear's default: kaiming_uniform_(a=sqrt(5)) gives U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-            weights.append(torch.empty(in_features, out_features).uniform_(-bound, bound, generator=gen))
-            biases.append(torch.empty(1, out_features).uniform_(-bound, bound, generator=gen))
+            weights.append(torch.empty(*shape, in_features, out_features).uniform_(-bound, bound, generator=gen))
+            biases.append(torch.empty(*shape, 1, out_features).uniform_(-bound, bound, generator=gen))
         self.weight = nn.Parameter(torch.stack(weights))
         self.bias = nn.Parameter(torch.stack(biases))
 
@@ -49,17 +53,26 @@ class BatchedLinear(nn.Module):
     def n_members(self) -> int:
         return self.weight.shape[0]
 
+    def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(weight [M*C, in, out], bias [M*C, 1, out]): views, one map per row block of the input."""
+        if self.copies == 1:
+            return self.weight, self.bias
+        return (self.weight.reshape(-1, self.in_features, self.out_features),
+                self.bias.reshape(-1, 1, self.out_features))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: [M, B, in_features] -> [M, B, out_features]."""
-        return torch.baddbmm(self.bias, x, self.weight)
+        """x: [M*C, B, in_features] -> [M*C, B, out_features]."""
+        weight, bias = self.matrices()
+        return torch.baddbmm(bias, x, weight)
 
 
 class BatchedMLP(nn.Module):
     """M independent MLPs ``in_dim -> hidden... -> out_dim`` with one activation between layers.
 
-    forward: x [M, B, in_dim] -> [M, B, out_dim]. With ``"elu"`` each hidden layer is ``bmm`` then
-    the fused bias + ELU operator (:mod:`icil.nn.fused`): the same function as ``baddbmm`` + ``nn.ELU``
-    up to float rounding, in fewer memory passes.
+    forward: x [M*C, B, in_dim] -> [M*C, B, out_dim] (C = ``copies``, see :class:`BatchedLinear`).
+    With ``"elu"`` each hidden layer is ``bmm`` then the fused bias + ELU operator
+    (:mod:`icil.nn.fused`): the function of ``baddbmm`` + ``nn.ELU`` up to float rounding, in
+    fewer memory passes.
     """
 
     def __init__(
@@ -69,6 +82,7 @@ class BatchedMLP(nn.Module):
         hidden: Sequence[int],
         activation: str,
         generators: Sequence[torch.Generator],
+        copies: int = 1,
     ):
         super().__init__()
         if activation not in ACTIVATIONS:
@@ -76,19 +90,21 @@ class BatchedMLP(nn.Module):
         sizes = [in_dim, *hidden, out_dim]
         layers: list[nn.Module] = []
         for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-            layers.append(BatchedLinear(fan_in, fan_out, generators))
+            layers.append(BatchedLinear(fan_in, fan_out, generators, copies))
             if i < len(sizes) - 2:
                 layers.append(ACTIVATIONS[activation]())
         self.net = nn.Sequential(*layers)
         self.in_dim = in_dim
         self.out_dim = out_dim
         self.fused_elu = activation == "elu"
+        self.linears: list[BatchedLinear] = layers[::2]  # registered through self.net
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.fused_elu:
             return self.net(x)
-        *hidden, last = self.net[::2]
+        *hidden, last = self.linears
         for layer in hidden:
-            x = bias_elu(torch.bmm(x, layer.weight), layer.bias)
+            weight, bias = layer.matrices()
+            x = bias_elu(torch.bmm(x, weight), bias)
         return last(x)
 
