@@ -60,3 +60,20 @@ def test_parameters_changed_elsewhere_are_picked_up() -> None:
         before = ps[0].detach().clone()
         opt.step()
         torch.testing.assert_close(ps[0].detach(), before - 1e-2, rtol=0, atol=1e-6)  # Adam's first step is lr
+
+
+def test_a_gradient_in_another_layout_gives_the_same_step() -> None:
+    """torch.autograd.grad may hand back a transposed gradient; the fused kernel must not read it
+    in memory order."""
+    results = []
+    for transposed in (False, True):
+        ps = params(3)
+        opt = MemberAdam(ps, lr=1e-2)
+        for p, g in zip(ps, grads(0)):
+            g = g[:3].clone()
+            p.grad = g.transpose(1, 2).contiguous().transpose(1, 2) if transposed else g
+        assert not transposed or not ps[0].grad.is_contiguous()
+        opt.step()
+        results.append([p.detach().clone() for p in ps])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
