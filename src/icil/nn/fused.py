@@ -17,7 +17,9 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("fused_elu.cpp")
-EXTENSION = "icil_fused_elu"
+EXTENSION = f"icil_fused_elu_{torch.backends.cpu.get_cpu_capability().lower()}"
+"""Named by the CPU's vector capability: a cache shared by machines of different CPUs keeps one
+-march=native build for each."""
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-fno-fast-math"]
 """-ffp-contract=off keeps every multiply and add separately rounded (fused multiply-adds only where
 the source asks for one with std::fma, which rounds once on any CPU), so the vector width that
