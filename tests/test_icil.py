@@ -93,7 +93,7 @@ def test_environment_classifier_on_phi_is_near_chance(cartpole_demos: Path) -> N
     sampler = MinibatchSampler(data, members, per_env=32)
     for it in range(1500):
         method.train_step(sampler.sample(), it)
-    obs = torch.cat([data.obs[0, e, : data.counts[0, e]] for e in range(2)]).unsqueeze(0)
+    obs = torch.cat([data.obs[data.rows(0, e)] for e in range(2)]).unsqueeze(0)
     env = torch.cat([torch.full((int(data.counts[0, e]),), e) for e in range(2)])
     with torch.no_grad():
         on_phi = (method.c_s(method.phi(obs))[0].argmax(-1) == env).float().mean()

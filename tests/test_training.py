@@ -42,11 +42,29 @@ def test_repetitions_use_disjoint_trajectories(cartpole_demos: Path) -> None:
     demos = demo_io.load(cartpole_demos)
     data = MemberData.from_demos(demos, [Member(3, 0, 1), Member(3, 1, 2)], pool_stride=3)
     for e in range(2):
-        first = data.obs[0, e, : data.counts[0, e]].numpy()
-        second = data.obs[1, e, : data.counts[1, e]].numpy()
+        first = data.obs[data.rows(0, e)].numpy()
+        second = data.obs[data.rows(1, e)].numpy()
         assert not (set(map(bytes, first)) & set(map(bytes, second)))
         expected = demos.select(e, range(0, 3))
         np.testing.assert_array_equal(first, demos.observations[expected])
+
+
+def test_members_sharing_transitions_share_table_rows(cartpole_demos: Path) -> None:
+    """Within a repetition, N_traj = 1 takes the first episodes of N_traj = 3: one copy in the table,
+    and every member still sees exactly its own transitions (observations, next ones and actions)."""
+    demos = demo_io.load(cartpole_demos)
+    members = [Member(1, 0, 1), Member(3, 0, 2), Member(2, 1, 3)]
+    data = MemberData.from_demos(demos, members, pool_stride=3)
+    assert len(data.obs) == sum(len(demos.select(e, range(r * 3, r * 3 + 3 if r == 0 else r * 3 + 2)))
+                                for r in (0, 1) for e in range(2))
+    for i, m in enumerate(members):
+        for e in range(2):
+            idx = demos.select(e, range(m.repetition * 3, m.repetition * 3 + m.n_traj))
+            rows = data.rows(i, e)
+            np.testing.assert_array_equal(data.obs[rows].numpy(), demos.observations[idx])
+            np.testing.assert_array_equal(data.next_obs[rows].numpy(), demos.next_observations[idx])
+            np.testing.assert_array_equal(data.actions[rows].numpy(), demos.actions[idx])
+    assert data.start[0, 0] == data.start[1, 0]
 
 
 def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
@@ -58,7 +76,7 @@ def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
     # every sampled observation belongs to that member's own data of that environment
     for m in range(3):
         for e in range(2):
-            own = {bytes(x) for x in data.obs[m, e, : data.counts[m, e]].numpy()}
+            own = {bytes(x) for x in data.obs[data.rows(m, e)].numpy()}
             assert {bytes(x) for x in batch.obs[m, e].numpy()} <= own
 
 

@@ -154,8 +154,8 @@ ENERGY_VERSION = 1
 
 def pooled_observations(data: MemberData) -> tuple[torch.Tensor, torch.Tensor]:
     """Each member's observations of every training environment, pooled: ([M, Nmax, D], counts [M])."""
-    m = data.obs.shape[0]
-    rows = [torch.cat([data.obs[i, e, : data.counts[i, e]] for e in range(data.obs.shape[1])]) for i in range(m)]
+    m = data.n_members
+    rows = [torch.cat([data.obs[data.rows(i, e)] for e in range(data.n_envs)]) for i in range(m)]
     counts = torch.tensor([len(r) for r in rows])
     pooled = torch.zeros(m, int(counts.max()), data.obs.shape[-1])
     for i, r in enumerate(rows):

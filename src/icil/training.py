@@ -46,38 +46,56 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass(frozen=True)
 class MemberData:
-    """The members' demonstrations, padded to a common length per environment.
+    """The members' demonstrations as one table of distinct transitions.
 
-    obs, next_obs: float32 [M, E, Nmax, D]; actions: int64 [M, E, Nmax]; counts: int64 [M, E]
-    (member m's environment e holds ``counts[m, e]`` valid transitions).
+    obs, next_obs: float32 [R, D]; actions: int64 [R]; start, counts: int64 [M, E]: member m's
+    environment e holds the ``counts[m, e]`` table rows from ``start[m, e]`` on. Members whose
+    transitions are a prefix of another member's (one repetition's smaller N_traj, or all members
+    when the pool stride is 0) point into the same rows, so the table, which every minibatch gathers
+    from at random, stays as small as the distinct data.
     """
 
     obs: torch.Tensor
     next_obs: torch.Tensor
     actions: torch.Tensor
+    start: torch.Tensor
     counts: torch.Tensor
 
     @classmethod
     def from_demos(cls, demos: demo_io.Demonstrations, members: list[Member], pool_stride: int) -> "MemberData":
         """Repetition r with n_traj n takes ranks [r*stride, r*stride + n) of every training environment."""
         n_envs = demos.n_envs
-        picks = [[demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
-                  for e in range(n_envs)] for m in members]
-        n_max = max(len(p) for row in picks for p in row)
-        shape = (len(members), n_envs, n_max)
-        obs = np.zeros((*shape, demos.obs_dim), np.float32)
-        next_obs = np.zeros_like(obs)
-        actions = np.zeros(shape, np.int64)
-        counts = np.zeros(shape[:2], np.int64)
-        for i, row in enumerate(picks):
-            for e, idx in enumerate(row):
-                n = len(idx)
-                obs[i, e, :n] = demos.observations[idx]
-                next_obs[i, e, :n] = demos.next_observations[idx]
-                actions[i, e, :n] = demos.actions[idx]
-                counts[i, e] = n
-        return cls(torch.from_numpy(obs), torch.from_numpy(next_obs), torch.from_numpy(actions),
-                   torch.from_numpy(counts))
+        picks = {(i, e): demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
+                 for i, m in enumerate(members) for e in range(n_envs)}
+        blocks: list[np.ndarray] = []  # transition indices of each distinct block, in table order
+        block_start: list[int] = []
+        start = np.zeros((len(members), n_envs), np.int64)
+        counts = np.zeros_like(start)
+        for key in sorted(picks, key=lambda k: -len(picks[k])):  # longest first: shorter ones reuse its rows
+            idx = picks[key]
+            b = next((j for j, rows in enumerate(blocks) if np.array_equal(rows[: len(idx)], idx)), None)
+            if b is None:
+                b = len(blocks)
+                block_start.append(sum(len(rows) for rows in blocks))
+                blocks.append(idx)
+            start[key] = block_start[b]
+            counts[key] = len(idx)
+        rows = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
+        return cls(torch.from_numpy(demos.observations[rows]), torch.from_numpy(demos.next_observations[rows]),
+                   torch.from_numpy(demos.actions[rows]), torch.from_numpy(start), torch.from_numpy(counts))
+
+    @property
+    def n_members(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def n_envs(self) -> int:
+        return self.start.shape[1]
+
+    def rows(self, member: int, env: int) -> slice:
+        """The table rows of ``member``'s environment ``env``."""
+        first = int(self.start[member, env])
+        return slice(first, first + int(self.counts[member, env]))
 
 
 class MinibatchSampler:
@@ -90,11 +108,7 @@ class MinibatchSampler:
         self.per_env = per_env
         self.with_next = with_next
         self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
-        m, e, n_max, d = data.obs.shape
-        self.flat_obs = data.obs.reshape(m * e * n_max, d)
-        self.flat_next = data.next_obs.reshape(m * e * n_max, d)
-        self.flat_act = data.actions.reshape(-1)
-        self.offsets = (torch.arange(m * e) * n_max).reshape(1, m, e, 1)
+        self.offsets = data.start.reshape(1, data.n_members, data.n_envs, 1)
         self._chunk: torch.Tensor | None = None
         self._pos = INDEX_CHUNK
 
@@ -112,10 +126,11 @@ class MinibatchSampler:
         self._pos += 1
         m, e, b = flat.shape
         index = flat.reshape(-1)
-        d = self.flat_obs.shape[1]
-        return Batch(self.flat_obs.index_select(0, index).reshape(m, e, b, d),
-                     self.flat_act.index_select(0, index).reshape(m, e, b),
-                     self.flat_next.index_select(0, index).reshape(m, e, b, d) if self.with_next else None)
+        data = self.data
+        d = data.obs.shape[1]
+        return Batch(data.obs.index_select(0, index).reshape(m, e, b, d),
+                     data.actions.index_select(0, index).reshape(m, e, b),
+                     data.next_obs.index_select(0, index).reshape(m, e, b, d) if self.with_next else None)
 
 
 @dataclass

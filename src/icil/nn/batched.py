@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from icil.nn.fused import bias_elu
+from icil.nn import fused
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
@@ -70,9 +70,10 @@ class BatchedMLP(nn.Module):
     """M independent MLPs ``in_dim -> hidden... -> out_dim`` with one activation between layers.
 
     forward: x [M*C, B, in_dim] -> [M*C, B, out_dim] (C = ``copies``, see :class:`BatchedLinear`).
-    With ``"elu"`` each hidden layer is ``bmm`` then the fused bias + ELU operator
-    (:mod:`icil.nn.fused`): the function of ``baddbmm`` + ``nn.ELU`` up to float rounding, in
-    fewer memory passes.
+    Our operators (:mod:`icil.nn.fused`) run two kinds of layer: with ``"elu"`` each hidden layer
+    is ``bmm`` then the fused bias + ELU (the function of ``baddbmm`` + ``nn.ELU`` up to float
+    rounding, in fewer memory passes), and a last layer of at most ``fused.NARROW_MAX`` outputs
+    is ``narrow_linear`` (``baddbmm``'s results, bit for bit, faster).
     """
 
     def __init__(
@@ -97,14 +98,22 @@ class BatchedMLP(nn.Module):
         self.in_dim = in_dim
         self.out_dim = out_dim
         self.fused_elu = activation == "elu"
+        self.narrow_out = out_dim <= fused.NARROW_MAX
         self.linears: list[BatchedLinear] = layers[::2]  # registered through self.net
+        self.activations: list[nn.Module] = layers[1::2]
+        if self.fused_elu or self.narrow_out:
+            fused.load()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.fused_elu:
-            return self.net(x)
         *hidden, last = self.linears
-        for layer in hidden:
-            weight, bias = layer.matrices()
-            x = bias_elu(torch.bmm(x, weight), bias)
+        for layer, activation in zip(hidden, self.activations):
+            if self.fused_elu:
+                weight, bias = layer.matrices()
+                x = torch.ops.icil.bias_elu(torch.bmm(x, weight), bias)
+            else:
+                x = activation(layer(x))
+        if self.narrow_out:
+            weight, bias = last.matrices()
+            return torch.ops.icil.narrow_linear(x, weight, bias)
         return last(x)
 

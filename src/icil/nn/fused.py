@@ -1,10 +1,15 @@
-"""The fused bias + ELU operator (``fused_elu.cpp``), compiled on first use.
+"""Our C++ operators for member-batched layers, compiled on first use.
 
-``bias_elu(z, bias)`` = ``elu(z + bias)`` for z [M, N, H] and bias [M, 1, H] (float32), with its
-own autograd node: the forward and the backward are one memory pass each, where torch's
-``baddbmm`` + ``elu`` take four and evaluate expm1 twice. The build (torch's C++ extension
-loader, g++ and ninja) happens once per machine and source version, in torch's extension cache
-(``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``); later processes only load it.
+- ``bias_elu(z, bias)`` (``fused_elu.cpp``) = ``elu(z + bias)`` for z [M, N, H] and bias [M, 1, H],
+  with its own autograd node: the forward and the backward are one memory pass each, where
+  torch's ``baddbmm`` + ``elu`` take four and evaluate expm1 twice.
+- ``narrow_linear(x, weight, bias)`` (``narrow_linear.cpp``) = ``baddbmm(bias, x, weight)`` for
+  x [M, N, K], weight [M, K, O <= 4], bias [M, 1, O]: a network's last layer, whose narrow
+  matrix products (forward and backward) MKL runs slowly; same bits as MKL, about twice as fast.
+
+All float32. The build (torch's C++ extension loader, g++ and ninja) happens once per machine and
+source version, in torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
+``~/.cache/torch_extensions``); later processes only load it.
 """
 
 from __future__ import annotations
@@ -16,14 +21,17 @@ from pathlib import Path
 
 import torch
 
-SOURCE = Path(__file__).with_name("fused_elu.cpp")
-EXTENSION = f"icil_fused_elu_{torch.backends.cpu.get_cpu_capability().lower()}"
+SOURCES = [Path(__file__).with_name(name) for name in ("fused_elu.cpp", "narrow_linear.cpp")]
+EXTENSION = f"icil_fused_{torch.backends.cpu.get_cpu_capability().lower()}"
 """Named by the CPU's vector capability: a cache shared by machines of different CPUs keeps one
 -march=native build for each."""
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-fno-fast-math"]
 """-ffp-contract=off keeps every multiply and add separately rounded (fused multiply-adds only where
 the source asks for one with std::fma, which rounds once on any CPU), so the vector width that
 -march=native picks does not change results."""
+
+NARROW_MAX = 4
+"""Widest output ``narrow_linear`` takes."""
 
 _loaded = False
 
@@ -35,7 +43,7 @@ def _ensure_ninja_on_path() -> None:
 
 
 def load() -> None:
-    """Build (first time only) and load the operator ``torch.ops.icil.bias_elu``."""
+    """Build (first time only) and load the operators ``torch.ops.icil.bias_elu`` and ``narrow_linear``."""
     global _loaded
     if _loaded:
         return
@@ -43,10 +51,11 @@ def load() -> None:
 
     _ensure_ninja_on_path()
     try:
-        load_extension(name=EXTENSION, sources=[str(SOURCE)], extra_cflags=CFLAGS, is_python_module=False,
-                       verbose=False)
+        load_extension(name=EXTENSION, sources=[str(p) for p in SOURCES], extra_cflags=CFLAGS,
+                       is_python_module=False, verbose=False)
     except (RuntimeError, OSError) as err:
-        raise RuntimeError(f"could not build the fused ELU kernel {SOURCE} (needs g++ and ninja): {err}") from err
+        names = ", ".join(str(p) for p in SOURCES)
+        raise RuntimeError(f"could not build the fused kernels {names} (needs g++ and ninja): {err}") from err
     _loaded = True
 
 
@@ -54,3 +63,9 @@ def bias_elu(z: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """elu(z + bias): z [M, N, H], bias [M, 1, H] -> [M, N, H] (float32)."""
     load()
     return torch.ops.icil.bias_elu(z, bias)
+
+
+def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """x @ weight + bias: x [M, N, K], weight [M, K, O <= NARROW_MAX], bias [M, 1, O] -> [M, N, O] (float32)."""
+    load()
+    return torch.ops.icil.narrow_linear(x, weight, bias)
