@@ -158,9 +158,10 @@ void backward_members(const Tensor& x, const Tensor& w, const Tensor& g, Tensor*
   }
 }
 
-// torch multiplies matrices whose contraction x rows x columns is below 400 with its own loop
-// (whose sums round differently from MKL's), not with MKL; in those cases this op calls torch.
-bool torch_small(const Tensor& x, const Tensor& w) { return x.size(1) * x.size(2) * w.size(2) < 400; }
+// Where torch's bmm does not call MKL's batched sgemm, this op calls torch: for matrices whose
+// contraction x rows x columns is below 400 torch runs its own loop, and for a single member it
+// runs a matrix product whose one-column case is MKL's matrix-vector routine; both round differently.
+bool torch_path(const Tensor& x, const Tensor& w) { return x.size(0) == 1 || x.size(1) * x.size(2) * w.size(2) < 400; }
 
 void check_shapes(const Tensor& x, const Tensor& w, const Tensor& b) {
   TORCH_CHECK(x.scalar_type() == at::kFloat && w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat,
@@ -177,7 +178,7 @@ class NarrowLinear : public torch::autograd::Function<NarrowLinear> {
     check_shapes(x, w, b);
     ctx->save_for_backward({x, w});
     ctx->saved_data["bias_sizes"] = b.sizes().vec();
-    if (!kHasForward || x.size(2) > kMaxChain || torch_small(x, w)) return at::baddbmm(b, x, w);
+    if (!kHasForward || x.size(2) > kMaxChain || torch_path(x, w)) return at::baddbmm(b, x, w);
     const Tensor xc = x.contiguous(), wc = w.contiguous(), bc = b.contiguous();
     switch (w.size(2)) {
       case 1: return forward_members<1>(xc, wc, bc);
@@ -195,7 +196,7 @@ class NarrowLinear : public torch::autograd::Function<NarrowLinear> {
     const Tensor& grad = grads[0];
     const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(grad, ctx->saved_data["bias_sizes"].toIntVector())
                                                : Tensor();  // as baddbmm's backward
-    if (at::GradMode::is_enabled() || !grad.is_contiguous() || x.size(1) > kMaxChain || torch_small(x, w)) {
+    if (at::GradMode::is_enabled() || !grad.is_contiguous() || x.size(1) > kMaxChain || torch_path(x, w)) {
       // create_graph, an expanded gradient (on which torch's bmm may take another path), a
       // contraction over more than kMaxChain rows, or tiny matrices: baddbmm's own backward
       // formulas, in differentiable ops (the loops below give the same bits where they apply).

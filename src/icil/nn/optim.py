@@ -48,8 +48,8 @@ class MemberAdam:
         sizes = [p.numel() for p in self.packed]
         total = sum(sizes)
         self.flat = nn.Parameter(torch.zeros(total + (-total) % PAD))
-        self.flat_grad = torch.zeros_like(self.flat)  # the padding stays zero
-        self.packed_grad = self.flat_grad[:total]
+        self.flat.grad = torch.zeros_like(self.flat)  # the padding stays zero; Adam only reads it
+        self.packed_grad = self.flat.grad[:total]
         views = [v.view_as(p) for v, p in zip(self.flat.detach()[:total].split(sizes), self.packed)]
         self.borrowed: list[tuple[nn.Parameter, torch.Tensor]] = []
         with torch.no_grad():
@@ -84,7 +84,6 @@ class MemberAdam:
             for p, view in self.borrowed:
                 view.copy_(p)
             torch.cat([p.grad.reshape(-1) for p in self.packed], out=self.packed_grad)
-            self.flat.grad = self.flat_grad
         self.adam.step()
         for p, view in self.borrowed:
             p.copy_(view)
