@@ -24,6 +24,7 @@ from icil.data import demos as demo_io
 from icil.ebm import load_energy
 from icil.methods.base import Batch, Method, TaskSpec
 from icil.methods.registry import build_method
+from icil.nn.allocator import keep_freed_memory
 from icil.nn.groups import member_groups
 from icil.seeding import derive_seed
 
@@ -173,6 +174,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     torch.set_num_threads(job.torch_threads)
     # Tiny gradients of well-fitted members turn denormal and slow every batched matmul ~2x.
     torch.set_flush_denormal(True)
+    keep_freed_memory()
     start = time.perf_counter()
     demos = demo_io.load(job.demos_path)
     data = MemberData.from_demos(demos, job.members, job.pool_stride)
