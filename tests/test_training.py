@@ -67,6 +67,30 @@ def test_members_sharing_transitions_share_table_rows(cartpole_demos: Path) -> N
     assert data.start[0, 0] == data.start[1, 0]
 
 
+@pytest.mark.parametrize(("gather_bytes", "ahead"), [(1, 1), (70_000, 22), (1 << 30, 256)])
+def test_gathering_ahead_gives_each_iterations_own_rows(cartpole_demos: Path, monkeypatch,
+                                                        gather_bytes: int, ahead: int) -> None:
+    """Batches gathered several iterations ahead (or one at a time) are the rows of each
+    iteration's own indices, across index refills."""
+    import icil.training as training
+
+    monkeypatch.setattr(training, "GATHER_BYTES", gather_bytes)
+    demos = demo_io.load(cartpole_demos)
+    data = MemberData.from_demos(demos, MEMBERS, pool_stride=3)
+    sampler = MinibatchSampler(data, MEMBERS, per_env=8)
+    assert sampler.ahead == ahead  # 22 does not divide the chunk: a short last gather
+    draws = MinibatchSampler(data, MEMBERS, per_env=8)  # same generators: the same index draws
+    for it in range(2 * training.INDEX_CHUNK + 3):
+        if draws._pos == training.INDEX_CHUNK:
+            draws._refill()
+        index = draws._chunk[draws._pos].reshape(-1)
+        draws._pos += 1
+        batch = sampler.sample()
+        assert torch.equal(batch.obs.reshape(-1, demos.obs_dim), data.obs[index]), it
+        assert torch.equal(batch.next_obs.reshape(-1, demos.obs_dim), data.next_obs[index]), it
+        assert torch.equal(batch.actions.reshape(-1), data.actions[index]), it
+
+
 def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
     demos = demo_io.load(cartpole_demos)
     data = MemberData.from_demos(demos, MEMBERS, pool_stride=3)

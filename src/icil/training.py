@@ -30,6 +30,8 @@ from icil.seeding import derive_seed
 
 INDEX_CHUNK = 256
 """Iterations of minibatch indices drawn at once per member."""
+GATHER_BYTES = 32 << 20
+"""Most bytes of minibatches gathered ahead at once (see :class:`MinibatchSampler`)."""
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,11 @@ class MemberData:
 class MinibatchSampler:
     """Uniform minibatch indices per member and environment, from each member's own generator.
 
-    ``with_next`` False leaves ``Batch.next_obs`` None (for methods that never read it)."""
+    Indices are drawn :data:`INDEX_CHUNK` iterations at a time; the minibatches of as many
+    iterations as fit in :data:`GATHER_BYTES` are then gathered at once, while the table is in
+    cache (one iteration's random rows, gathered after a training step has evicted the table, cost
+    a cache miss each). ``with_next`` False leaves ``Batch.next_obs`` None (for methods that never
+    read it)."""
 
     def __init__(self, data: MemberData, members: list[Member], per_env: int, with_next: bool = True):
         self.data = data
@@ -110,8 +116,12 @@ class MinibatchSampler:
         self.with_next = with_next
         self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
         self.offsets = data.start.reshape(1, data.n_members, data.n_envs, 1)
+        row_bytes = data.obs.shape[1] * 4 * (2 if with_next else 1) + 8
+        self.ahead = max(1, min(INDEX_CHUNK, GATHER_BYTES // (row_bytes * data.start.numel() * per_env)))
         self._chunk: torch.Tensor | None = None
         self._pos = INDEX_CHUNK
+        self._gathered: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
+        self._gathered_from = self._gathered_to = 0
 
     def _refill(self) -> None:
         m, e = self.data.counts.shape
@@ -119,19 +129,28 @@ class MinibatchSampler:
         local = (draws * self.data.counts.reshape(1, m, e, 1)).long()
         self._chunk = local + self.offsets
         self._pos = 0
+        self._gathered_from = self._gathered_to = 0  # nothing of the new chunk gathered yet
+
+    def _gather(self) -> None:
+        """The minibatches of iterations [pos, pos + ahead) of the index chunk."""
+        chunk = self._chunk[self._pos:self._pos + self.ahead]  # [n, M, E, b]
+        index = chunk.reshape(-1)
+        data = self.data
+        d = data.obs.shape[1]
+        self._gathered = (data.obs.index_select(0, index).reshape(*chunk.shape, d),
+                          data.actions.index_select(0, index).reshape(chunk.shape),
+                          data.next_obs.index_select(0, index).reshape(*chunk.shape, d) if self.with_next else None)
+        self._gathered_from, self._gathered_to = self._pos, self._pos + len(chunk)
 
     def sample(self) -> Batch:
         if self._pos == INDEX_CHUNK:
             self._refill()
-        flat = self._chunk[self._pos]  # [M, E, b]
+        if not self._gathered_from <= self._pos < self._gathered_to:
+            self._gather()
+        k = self._pos - self._gathered_from
         self._pos += 1
-        m, e, b = flat.shape
-        index = flat.reshape(-1)
-        data = self.data
-        d = data.obs.shape[1]
-        return Batch(data.obs.index_select(0, index).reshape(m, e, b, d),
-                     data.actions.index_select(0, index).reshape(m, e, b),
-                     data.next_obs.index_select(0, index).reshape(m, e, b, d) if self.with_next else None)
+        obs, actions, next_obs = self._gathered
+        return Batch(obs[k], actions[k], None if next_obs is None else next_obs[k])
 
 
 @dataclass

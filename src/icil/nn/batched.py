@@ -73,7 +73,7 @@ class BatchedMLP(nn.Module):
     Our operators (:mod:`icil.nn.fused`) run two kinds of layer: with ``"elu"`` each hidden layer
     is ``bmm`` then the fused bias + ELU (the function of ``baddbmm`` + ``nn.ELU`` up to float
     rounding, in fewer memory passes), and a last layer of at most ``fused.NARROW_MAX`` outputs
-    is ``narrow_linear`` (``baddbmm``'s results, bit for bit, faster).
+    over more than one matrix is ``narrow_linear`` (``baddbmm``'s results, bit for bit, faster).
     """
 
     def __init__(
@@ -112,7 +112,7 @@ class BatchedMLP(nn.Module):
                 x = torch.ops.icil.bias_elu(torch.bmm(x, weight), bias)
             else:
                 x = activation(layer(x))
-        if self.narrow_out:
+        if self.narrow_out and x.shape[0] > 1:  # one matrix: torch's own path (narrow_linear would call it)
             weight, bias = last.matrices()
             return torch.ops.icil.narrow_linear(x, weight, bias)
         return last(x)

@@ -17,6 +17,7 @@
 #include <immintrin.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <vector>
@@ -177,7 +178,6 @@ class NarrowLinear : public torch::autograd::Function<NarrowLinear> {
   static Tensor forward(torch::autograd::AutogradContext* ctx, const Tensor& x, const Tensor& w, const Tensor& b) {
     check_shapes(x, w, b);
     ctx->save_for_backward({x, w});
-    ctx->saved_data["bias_sizes"] = b.sizes().vec();
     if (!kHasForward || x.size(2) > kMaxChain || torch_path(x, w)) return at::baddbmm(b, x, w);
     const Tensor xc = x.contiguous(), wc = w.contiguous(), bc = b.contiguous();
     switch (w.size(2)) {
@@ -194,7 +194,8 @@ class NarrowLinear : public torch::autograd::Function<NarrowLinear> {
     const Tensor& x = saved[0];
     const Tensor& w = saved[1];
     const Tensor& grad = grads[0];
-    const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(grad, ctx->saved_data["bias_sizes"].toIntVector())
+    const std::array<int64_t, 3> bias_shape{w.size(0), 1, w.size(2)};
+    const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(grad, at::IntArrayRef(bias_shape))
                                                : Tensor();  // as baddbmm's backward
     if (at::GradMode::is_enabled() || !grad.is_contiguous() || x.size(1) > kMaxChain || torch_path(x, w)) {
       // create_graph, an expanded gradient (on which torch's bmm may take another path), a
