@@ -65,13 +65,16 @@ def test_training_is_deterministic(name: str, cartpole_demos: Path, cartpole_ene
 
 
 def policy_cross_entropy(method: Method, data: MemberData) -> torch.Tensor:
-    """Each member's cross entropy [M] on its own demonstrations."""
+    """Each member's cross entropy [M] on its own demonstrations (every environment's rows, padded)."""
+    rows = [torch.cat([torch.arange(data.rows(i, e).start, data.rows(i, e).stop) for e in range(data.n_envs)])
+            for i in range(data.n_members)]
+    n = max(len(r) for r in rows)
+    index = torch.stack([torch.cat([r, r[:1].expand(n - len(r))]) for r in rows])  # [M, n]
+    valid = torch.stack([torch.arange(n) < len(r) for r in rows])
     with torch.no_grad():
-        m, e, n, d = data.obs.shape
-        logits = method.policy_logits(data.obs.reshape(m, e * n, d))
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), data.actions.reshape(-1), reduction="none")
-        valid = (torch.arange(n).reshape(1, 1, n) < data.counts.unsqueeze(-1)).reshape(m, -1)
-        return (ce.reshape(m, -1) * valid).sum(1) / valid.sum(1)
+        logits = method.policy_logits(data.obs[index])
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), data.actions[index].reshape(-1), reduction="none")
+        return (ce.reshape(index.shape) * valid).sum(1) / valid.sum(1)
 
 
 CROSS_ENTROPY_METHODS = [name for name in ALL_METHODS if not name.startswith("valuedice")]
