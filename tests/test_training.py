@@ -42,11 +42,53 @@ def test_repetitions_use_disjoint_trajectories(cartpole_demos: Path) -> None:
     demos = demo_io.load(cartpole_demos)
     data = MemberData.from_demos(demos, [Member(3, 0, 1), Member(3, 1, 2)], pool_stride=3)
     for e in range(2):
-        first = data.obs[0, e, : data.counts[0, e]].numpy()
-        second = data.obs[1, e, : data.counts[1, e]].numpy()
+        first = data.obs[data.rows(0, e)].numpy()
+        second = data.obs[data.rows(1, e)].numpy()
         assert not (set(map(bytes, first)) & set(map(bytes, second)))
         expected = demos.select(e, range(0, 3))
         np.testing.assert_array_equal(first, demos.observations[expected])
+
+
+def test_members_sharing_transitions_share_table_rows(cartpole_demos: Path) -> None:
+    """Within a repetition, N_traj = 1 takes the first episodes of N_traj = 3: one copy in the table,
+    and every member still sees exactly its own transitions (observations, next ones and actions)."""
+    demos = demo_io.load(cartpole_demos)
+    members = [Member(1, 0, 1), Member(3, 0, 2), Member(2, 1, 3)]
+    data = MemberData.from_demos(demos, members, pool_stride=3)
+    assert len(data.obs) == sum(len(demos.select(e, range(r * 3, r * 3 + 3 if r == 0 else r * 3 + 2)))
+                                for r in (0, 1) for e in range(2))
+    for i, m in enumerate(members):
+        for e in range(2):
+            idx = demos.select(e, range(m.repetition * 3, m.repetition * 3 + m.n_traj))
+            rows = data.rows(i, e)
+            np.testing.assert_array_equal(data.obs[rows].numpy(), demos.observations[idx])
+            np.testing.assert_array_equal(data.next_obs[rows].numpy(), demos.next_observations[idx])
+            np.testing.assert_array_equal(data.actions[rows].numpy(), demos.actions[idx])
+    assert data.start[0, 0] == data.start[1, 0]
+
+
+@pytest.mark.parametrize(("gather_bytes", "ahead"), [(1, 1), (70_000, 22), (1 << 30, 256)])
+def test_gathering_ahead_gives_each_iterations_own_rows(cartpole_demos: Path, monkeypatch,
+                                                        gather_bytes: int, ahead: int) -> None:
+    """Batches gathered several iterations ahead (or one at a time) are the rows of each
+    iteration's own indices, across index refills."""
+    import icil.training as training
+
+    monkeypatch.setattr(training, "GATHER_BYTES", gather_bytes)
+    demos = demo_io.load(cartpole_demos)
+    data = MemberData.from_demos(demos, MEMBERS, pool_stride=3)
+    sampler = MinibatchSampler(data, MEMBERS, per_env=8)
+    assert sampler.ahead == ahead  # 22 does not divide the chunk: a short last gather
+    draws = MinibatchSampler(data, MEMBERS, per_env=8)  # same generators: the same index draws
+    for it in range(2 * training.INDEX_CHUNK + 3):
+        if draws._pos == training.INDEX_CHUNK:
+            draws._refill()
+        index = draws._chunk[draws._pos].reshape(-1)
+        draws._pos += 1
+        batch = sampler.sample()
+        assert torch.equal(batch.obs.reshape(-1, demos.obs_dim), data.obs[index]), it
+        assert torch.equal(batch.next_obs.reshape(-1, demos.obs_dim), data.next_obs[index]), it
+        assert torch.equal(batch.actions.reshape(-1), data.actions[index]), it
 
 
 def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
@@ -58,7 +100,7 @@ def test_minibatches_are_stratified_and_in_range(cartpole_demos: Path) -> None:
     # every sampled observation belongs to that member's own data of that environment
     for m in range(3):
         for e in range(2):
-            own = {bytes(x) for x in data.obs[m, e, : data.counts[m, e]].numpy()}
+            own = {bytes(x) for x in data.obs[data.rows(m, e)].numpy()}
             assert {bytes(x) for x in batch.obs[m, e].numpy()} <= own
 
 

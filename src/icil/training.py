@@ -24,11 +24,14 @@ from icil.data import demos as demo_io
 from icil.ebm import load_energy
 from icil.methods.base import Batch, Method, TaskSpec
 from icil.methods.registry import build_method
+from icil.nn.allocator import keep_freed_memory
 from icil.nn.groups import member_groups
 from icil.seeding import derive_seed
 
 INDEX_CHUNK = 256
 """Iterations of minibatch indices drawn at once per member."""
+GATHER_BYTES = 32 << 20
+"""Most bytes of minibatches gathered ahead at once (see :class:`MinibatchSampler`)."""
 
 
 @dataclass(frozen=True)
@@ -46,57 +49,79 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass(frozen=True)
 class MemberData:
-    """The members' demonstrations, padded to a common length per environment.
+    """The members' demonstrations as one table of distinct transitions.
 
-    obs, next_obs: float32 [M, E, Nmax, D]; actions: int64 [M, E, Nmax]; counts: int64 [M, E]
-    (member m's environment e holds ``counts[m, e]`` valid transitions).
+    obs, next_obs: float32 [R, D]; actions: int64 [R]; start, counts: int64 [M, E]: member m's
+    environment e holds the ``counts[m, e]`` table rows from ``start[m, e]`` on. Members whose
+    transitions are a prefix of another member's (one repetition's smaller N_traj, or all members
+    when the pool stride is 0) point into the same rows, so the table, which every minibatch gathers
+    from at random, stays as small as the distinct data.
     """
 
     obs: torch.Tensor
     next_obs: torch.Tensor
     actions: torch.Tensor
+    start: torch.Tensor
     counts: torch.Tensor
 
     @classmethod
     def from_demos(cls, demos: demo_io.Demonstrations, members: list[Member], pool_stride: int) -> "MemberData":
         """Repetition r with n_traj n takes ranks [r*stride, r*stride + n) of every training environment."""
         n_envs = demos.n_envs
-        picks = [[demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
-                  for e in range(n_envs)] for m in members]
-        n_max = max(len(p) for row in picks for p in row)
-        shape = (len(members), n_envs, n_max)
-        obs = np.zeros((*shape, demos.obs_dim), np.float32)
-        next_obs = np.zeros_like(obs)
-        actions = np.zeros(shape, np.int64)
-        counts = np.zeros(shape[:2], np.int64)
-        for i, row in enumerate(picks):
-            for e, idx in enumerate(row):
-                n = len(idx)
-                obs[i, e, :n] = demos.observations[idx]
-                next_obs[i, e, :n] = demos.next_observations[idx]
-                actions[i, e, :n] = demos.actions[idx]
-                counts[i, e] = n
-        return cls(torch.from_numpy(obs), torch.from_numpy(next_obs), torch.from_numpy(actions),
-                   torch.from_numpy(counts))
+        picks = {(i, e): demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
+                 for i, m in enumerate(members) for e in range(n_envs)}
+        blocks: list[np.ndarray] = []  # transition indices of each distinct block, in table order
+        block_start: list[int] = []
+        start = np.zeros((len(members), n_envs), np.int64)
+        counts = np.zeros_like(start)
+        for key in sorted(picks, key=lambda k: -len(picks[k])):  # longest first: shorter ones reuse its rows
+            idx = picks[key]
+            b = next((j for j, rows in enumerate(blocks) if np.array_equal(rows[: len(idx)], idx)), None)
+            if b is None:
+                b = len(blocks)
+                block_start.append(sum(len(rows) for rows in blocks))
+                blocks.append(idx)
+            start[key] = block_start[b]
+            counts[key] = len(idx)
+        rows = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
+        return cls(torch.from_numpy(demos.observations[rows]), torch.from_numpy(demos.next_observations[rows]),
+                   torch.from_numpy(demos.actions[rows]), torch.from_numpy(start), torch.from_numpy(counts))
+
+    @property
+    def n_members(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def n_envs(self) -> int:
+        return self.start.shape[1]
+
+    def rows(self, member: int, env: int) -> slice:
+        """The table rows of ``member``'s environment ``env``."""
+        first = int(self.start[member, env])
+        return slice(first, first + int(self.counts[member, env]))
 
 
 class MinibatchSampler:
     """Uniform minibatch indices per member and environment, from each member's own generator.
 
-    ``with_next`` False leaves ``Batch.next_obs`` None (for methods that never read it)."""
+    Indices are drawn :data:`INDEX_CHUNK` iterations at a time; the minibatches of as many
+    iterations as fit in :data:`GATHER_BYTES` are then gathered at once, while the table is in
+    cache (one iteration's random rows, gathered after a training step has evicted the table, cost
+    a cache miss each). ``with_next`` False leaves ``Batch.next_obs`` None (for methods that never
+    read it)."""
 
     def __init__(self, data: MemberData, members: list[Member], per_env: int, with_next: bool = True):
         self.data = data
         self.per_env = per_env
         self.with_next = with_next
         self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
-        m, e, n_max, d = data.obs.shape
-        self.flat_obs = data.obs.reshape(m * e * n_max, d)
-        self.flat_next = data.next_obs.reshape(m * e * n_max, d)
-        self.flat_act = data.actions.reshape(-1)
-        self.offsets = (torch.arange(m * e) * n_max).reshape(1, m, e, 1)
+        self.offsets = data.start.reshape(1, data.n_members, data.n_envs, 1)
+        row_bytes = data.obs.shape[1] * 4 * (2 if with_next else 1) + 8
+        self.ahead = max(1, min(INDEX_CHUNK, GATHER_BYTES // (row_bytes * data.start.numel() * per_env)))
         self._chunk: torch.Tensor | None = None
         self._pos = INDEX_CHUNK
+        self._gathered: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
+        self._gathered_from = self._gathered_to = 0
 
     def _refill(self) -> None:
         m, e = self.data.counts.shape
@@ -104,18 +129,28 @@ class MinibatchSampler:
         local = (draws * self.data.counts.reshape(1, m, e, 1)).long()
         self._chunk = local + self.offsets
         self._pos = 0
+        self._gathered_from = self._gathered_to = 0  # nothing of the new chunk gathered yet
+
+    def _gather(self) -> None:
+        """The minibatches of iterations [pos, pos + ahead) of the index chunk."""
+        chunk = self._chunk[self._pos:self._pos + self.ahead]  # [n, M, E, b]
+        index = chunk.reshape(-1)
+        data = self.data
+        d = data.obs.shape[1]
+        self._gathered = (data.obs.index_select(0, index).reshape(*chunk.shape, d),
+                          data.actions.index_select(0, index).reshape(chunk.shape),
+                          data.next_obs.index_select(0, index).reshape(*chunk.shape, d) if self.with_next else None)
+        self._gathered_from, self._gathered_to = self._pos, self._pos + len(chunk)
 
     def sample(self) -> Batch:
         if self._pos == INDEX_CHUNK:
             self._refill()
-        flat = self._chunk[self._pos]  # [M, E, b]
+        if not self._gathered_from <= self._pos < self._gathered_to:
+            self._gather()
+        k = self._pos - self._gathered_from
         self._pos += 1
-        m, e, b = flat.shape
-        index = flat.reshape(-1)
-        d = self.flat_obs.shape[1]
-        return Batch(self.flat_obs.index_select(0, index).reshape(m, e, b, d),
-                     self.flat_act.index_select(0, index).reshape(m, e, b),
-                     self.flat_next.index_select(0, index).reshape(m, e, b, d) if self.with_next else None)
+        obs, actions, next_obs = self._gathered
+        return Batch(obs[k], actions[k], None if next_obs is None else next_obs[k])
 
 
 @dataclass
@@ -158,6 +193,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     torch.set_num_threads(job.torch_threads)
     # Tiny gradients of well-fitted members turn denormal and slow every batched matmul ~2x.
     torch.set_flush_denormal(True)
+    keep_freed_memory()
     start = time.perf_counter()
     demos = demo_io.load(job.demos_path)
     data = MemberData.from_demos(demos, job.members, job.pool_stride)
