@@ -70,20 +70,19 @@ class MemberData:
         n_envs = demos.n_envs
         picks = {(i, e): demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
                  for i, m in enumerate(members) for e in range(n_envs)}
-        blocks: list[np.ndarray] = []  # transition indices of each distinct block, in table order
-        block_start: list[int] = []
+        blocks: list[tuple[int, np.ndarray]] = []  # (first table row, transition indices), in table order
         start = np.zeros((len(members), n_envs), np.int64)
         counts = np.zeros_like(start)
+        table_rows = 0
         for key in sorted(picks, key=lambda k: -len(picks[k])):  # longest first: shorter ones reuse its rows
             idx = picks[key]
-            b = next((j for j, rows in enumerate(blocks) if np.array_equal(rows[: len(idx)], idx)), None)
-            if b is None:
-                b = len(blocks)
-                block_start.append(sum(len(rows) for rows in blocks))
-                blocks.append(idx)
-            start[key] = block_start[b]
+            first = next((f for f, rows in blocks if np.array_equal(rows[: len(idx)], idx)), None)
+            if first is None:
+                first, table_rows = table_rows, table_rows + len(idx)
+                blocks.append((first, idx))
+            start[key] = first
             counts[key] = len(idx)
-        rows = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
+        rows = np.concatenate([idx for _, idx in blocks]) if blocks else np.zeros(0, np.int64)
         return cls(torch.from_numpy(demos.observations[rows]), torch.from_numpy(demos.next_observations[rows]),
                    torch.from_numpy(demos.actions[rows]), torch.from_numpy(start), torch.from_numpy(counts))
 

@@ -2,8 +2,8 @@
 
 A training step allocates and frees the same few hundred tensors every iteration, many of them
 above glibc's (adaptive) mmap threshold or at the top of its heap, which glibc hands back to the
-kernel on free; the next iteration then takes a page fault per 4 KiB it touches again (ICIL: ~250
-faults per iteration). Fixing the mmap threshold at 32 MiB and the trim threshold at 256 MiB keeps
+kernel on free; the next iteration then takes a page fault per 4 KiB it touches again (ICIL's
+steps did, every iteration). Fixing the mmap threshold at 32 MiB and the trim threshold at 256 MiB keeps
 that memory mapped: the allocator then reuses it. Results do not change (only where tensors live);
 elsewhere than glibc this does nothing.
 """

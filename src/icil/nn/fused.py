@@ -5,7 +5,7 @@
   torch's ``baddbmm`` + ``elu`` take four and evaluate expm1 twice.
 - ``narrow_linear(x, weight, bias)`` (``narrow_linear.cpp``) = ``baddbmm(bias, x, weight)`` for
   x [M, N, K], weight [M, K, O <= 4], bias [M, 1, O]: a network's last layer, whose narrow
-  matrix products (forward and backward) MKL runs slowly; same bits as MKL, about twice as fast.
+  matrix products (forward and backward) MKL runs slowly; same bits as MKL.
 
 All float32. The build (torch's C++ extension loader, g++ and ninja) happens once per machine and
 source version, in torch's extension cache (``TORCH_EXTENSIONS_DIR``, default

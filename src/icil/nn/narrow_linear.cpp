@@ -1,15 +1,15 @@
 // Member-batched affine map to a narrow output (at most 4 features): out = x @ weight + bias.
 //
 // A network's last layer (2 to 4 action logits, one energy or MINE score) is a matrix product
-// whose output has 1 to 4 columns. MKL's batched sgemm runs such shapes at a tenth of its speed
-// for square ones, and the two matrix products of their backward pass cost as much as the
-// forward. This op keeps torch's baddbmm for the forward and computes the backward with loops
-// that vectorise over the 64-wide side.
+// whose output has 1 to 4 columns, a shape on which MKL's batched sgemm runs far below its speed
+// for square ones, forward and backward. This op computes the forward with the rows in the lanes
+// of a vector (AVX-512; without it the forward is torch's baddbmm) and the backward with loops
+// that vectorise over the wide side.
 //
 // The loops reproduce MKL's results bit for bit: for every shape these networks use, MKL
 // computes each output element as one chain of fused multiply-adds over the contraction index in
-// ascending order, starting from zero (tests/test_fused.py checks it against torch on this CPU),
-// and so do these loops, with std::fma and -ffp-contract=off.
+// ascending order, starting from zero, and baddbmm adds the bias after it; so do these loops,
+// with std::fma and -ffp-contract=off (tests/test_narrow_linear.py checks the bits against torch).
 #include <ATen/ATen.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
@@ -28,9 +28,24 @@ using at::Tensor;
 
 constexpr int64_t kMaxOut = 4;  // widest output this op takes (wider ones gain nothing)
 constexpr int64_t kTile = 64;   // columns of the wide side held in registers at once
-constexpr int64_t kMaxChain = 128;
 // Longest contraction these loops take: up to it MKL sums in one ascending chain (checked up to
 // this length); beyond it MKL may split the sum, so the op calls torch's matrix products instead.
+constexpr int64_t kMaxChain = 128;
+
+// acc[o][k] += sum over i (ascending) of x[i, k] * g[i, o] for k < cols; inlined, so that a constant
+// cols (the full tile) gives fixed-length vector loops.
+template <int O>
+__attribute__((always_inline)) inline void accumulate(const float* __restrict__ x, const float* __restrict__ g,
+                                                      float (&acc)[O][kTile], int64_t rows, int64_t width,
+                                                      int64_t cols) {
+  for (int64_t i = 0; i < rows; ++i) {
+    const float* __restrict__ xr = x + i * width;
+    for (int o = 0; o < O; ++o) {
+      const float go = g[i * O + o];
+      for (int64_t k = 0; k < cols; ++k) acc[o][k] = std::fma(xr[k], go, acc[o][k]);
+    }
+  }
+}
 
 // dweight[k, o] = sum over i (ascending) of x[i, k] * g[i, o]; x [N, K], g [N, O], dweight [K, O].
 template <int O>
@@ -39,23 +54,10 @@ void weight_grad(const float* __restrict__ x, const float* __restrict__ g, float
   for (int64_t k0 = 0; k0 < width; k0 += kTile) {
     const int64_t cols = std::min(kTile, width - k0);
     float acc[O][kTile] = {};
-    if (cols == kTile) {
-      for (int64_t i = 0; i < rows; ++i) {
-        const float* __restrict__ xr = x + i * width + k0;
-        for (int o = 0; o < O; ++o) {
-          const float go = g[i * O + o];
-          for (int64_t k = 0; k < kTile; ++k) acc[o][k] = std::fma(xr[k], go, acc[o][k]);
-        }
-      }
-    } else {
-      for (int64_t i = 0; i < rows; ++i) {
-        const float* __restrict__ xr = x + i * width + k0;
-        for (int o = 0; o < O; ++o) {
-          const float go = g[i * O + o];
-          for (int64_t k = 0; k < cols; ++k) acc[o][k] = std::fma(xr[k], go, acc[o][k]);
-        }
-      }
-    }
+    if (cols == kTile)
+      accumulate<O>(x + k0, g, acc, rows, width, kTile);
+    else
+      accumulate<O>(x + k0, g, acc, rows, width, cols);
     for (int64_t k = 0; k < cols; ++k)
       for (int o = 0; o < O; ++o) dw[(k0 + k) * O + o] = acc[o][k];
   }
