@@ -108,8 +108,7 @@ class BatchedMLP(nn.Module):
         *hidden, last = self.linears
         for layer, activation in zip(hidden, self.activations):
             if self.fused_elu:
-                weight, bias = layer.matrices()
-                x = torch.ops.icil.bias_elu(torch.bmm(x, weight), bias)
+                x = torch.ops.icil.dense_elu(x, *layer.matrices())
             else:
                 x = activation(layer(x))
         if self.narrow_out and x.shape[0] > 1:  # one matrix: torch's own path (narrow_linear would call it)

@@ -3,6 +3,9 @@
 - ``bias_elu(z, bias)`` (``fused_elu.cpp``) = ``elu(z + bias)`` for z [M, N, H] and bias [M, 1, H],
   with its own autograd node: the forward and the backward are one memory pass each, where
   torch's ``baddbmm`` + ``elu`` take four and evaluate expm1 twice.
+- ``dense_elu(x, weight, bias)`` (``fused_elu.cpp``) = ``bias_elu(bmm(x, weight), bias)``, bit for bit,
+  for a whole hidden layer: member by member, so that the pre-activations and the gradients stay in
+  the cache between the matrix products and the activation (forward and backward one op each).
 - ``narrow_linear(x, weight, bias)`` (``narrow_linear.cpp``) = ``baddbmm(bias, x, weight)`` for
   x [M, N, K], weight [M, K, O <= 4], bias [M, 1, O]: a network's last layer, whose narrow
   matrix products (forward and backward) MKL runs slowly; same bits as MKL.
@@ -43,7 +46,8 @@ def _ensure_ninja_on_path() -> None:
 
 
 def load() -> None:
-    """Build (first time only) and load the operators ``torch.ops.icil.bias_elu`` and ``narrow_linear``."""
+    """Build (first time only) and load the operators ``torch.ops.icil.bias_elu``, ``dense_elu`` and
+    ``narrow_linear``."""
     global _loaded
     if _loaded:
         return
@@ -63,6 +67,12 @@ def bias_elu(z: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """elu(z + bias): z [M, N, H], bias [M, 1, H] -> [M, N, H] (float32)."""
     load()
     return torch.ops.icil.bias_elu(z, bias)
+
+
+def dense_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """elu(x @ weight + bias): x [M, N, K], weight [M, K, H], bias [M, 1, H] -> [M, N, H] (float32)."""
+    load()
+    return torch.ops.icil.dense_elu(x, weight, bias)
 
 
 def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

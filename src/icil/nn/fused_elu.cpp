@@ -1,8 +1,11 @@
-// Fused bias + ELU for member-batched layers: y = elu(z + bias), one pass forward, one backward.
+// Fused ELU layers for member-batched networks (alpha = 1, float32):
+// - bias_elu(z, bias) = elu(z + bias): one memory pass forward, one backward;
+// - dense_elu(x, weight, bias) = elu(x @ weight + bias): the whole hidden layer, member by member,
+//   so that a member's pre-activations and gradients stay in the core's cache between the matrix
+//   products and the activation (torch's bmm + bias_elu write and re-read them in memory).
 //
 // torch's ELU evaluates expm1 through SLEEF (about 7x the cost of exp here) and its backward
 // evaluates it again; with the bias add of baddbmm that is four memory passes per hidden layer.
-// This op reads z once and writes y once; the backward reads the incoming gradient and y once.
 //
 // exp is our own (Cephes-style range reduction and polynomial) in plain IEEE single precision,
 // compiled with -ffp-contract=off and without -ffast-math: each element is the same sequence of
@@ -11,14 +14,28 @@
 //
 // ELU(x) = x for x > 0, exp(x) - 1 otherwise (alpha = 1). Its derivative is 1 for x > 0 and
 // exp(x) = ELU(x) + 1 otherwise, so the backward needs only y: dz = g * (min(y, 0) + 1).
+//
+// dense_elu's matrix products reproduce MKL's (torch's bmm) bit for bit: for these shapes MKL
+// computes each output element as one chain of fused multiply-adds over the contraction index in
+// ascending order, starting from zero (see narrow_linear.cpp), and so does the register-tiled loop
+// below; its results are therefore those of bmm + bias_elu, forward and backward
+// (tests/test_dense_elu.py checks the bits). Shapes on which torch does not call MKL's sgemm, or
+// on which MKL may split the chain, take bmm + bias_elu themselves.
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <bit>
 #include <cmath>
 #include <cstdint>
 #include <tuple>
+#include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -46,6 +63,13 @@ inline float exp_nonpositive(float x) {
   return p * std::bit_cast<float>((exponent + 127) << 23);
 }
 
+inline float elu(float x) {
+  const float e = exp_nonpositive(x > 0.0f ? 0.0f : x);  // for every lane: the loops stay vectorised
+  return x > 0.0f ? x : e - 1.0f;
+}
+
+inline float elu_slope(float y) { return (y > 0.0f ? 0.0f : y) + 1.0f; }
+
 void check_shapes(const Tensor& z, const Tensor& bias) {
   TORCH_CHECK(z.scalar_type() == at::kFloat && bias.scalar_type() == at::kFloat,
               "icil::bias_elu: float32 tensors expected, got ", z.scalar_type(), " and ", bias.scalar_type());
@@ -70,9 +94,7 @@ Tensor bias_elu_forward(const Tensor& z_in, const Tensor& bias_in) {
       const float* __restrict__ zr = zp + (m * rows + i) * width;
       float* __restrict__ yr = yp + (m * rows + i) * width;
       for (int64_t h = 0; h < width; ++h) {
-        const float x = zr[h] + b[h];
-        const float e = exp_nonpositive(x > 0.0f ? 0.0f : x);
-        yr[h] = x > 0.0f ? x : e - 1.0f;
+        yr[h] = elu(zr[h] + b[h]);
       }
     }
   }
@@ -95,8 +117,7 @@ std::tuple<Tensor, Tensor> elu_backward_from_output(const Tensor& grad_in, const
     for (int64_t i = 0; i < rows; ++i) {
       const int64_t row = (m * rows + i) * width;
       for (int64_t h = 0; h < width; ++h) {
-        const float slope = (yp[row + h] > 0.0f ? 0.0f : yp[row + h]) + 1.0f;
-        const float d = gp[row + h] * slope;
+        const float d = gp[row + h] * elu_slope(yp[row + h]);
         dp[row + h] = d;
         db[h] += d;
       }
@@ -129,8 +150,230 @@ class BiasELU : public torch::autograd::Function<BiasELU> {
 
 Tensor bias_elu(const Tensor& z, const Tensor& bias) { return BiasELU::apply(z, bias); }
 
+// ---- dense_elu: the matrix product and the activation of one hidden layer, member by member ----
+
+constexpr int64_t kMaxChain = 128;  // longest contraction taken (MKL's single chain, as narrow_linear.cpp)
+constexpr int64_t kMinRows = 16;    // fewest rows taken
+
+#if defined(__AVX512F__)
+constexpr bool kHasDense = true;
+
+// c[r * cs + j] = sum over k (ascending, from zero) of a[r * as + k * ak] * b[k * bs + j], for r < R
+// and j < 16 * Q; the last vector of columns is masked by `last`.
+template <int R, int Q>
+__attribute__((always_inline)) inline void tile(const float* __restrict__ a, int64_t as, int64_t ak,
+                                                const float* __restrict__ b, int64_t bs, int64_t depth,
+                                                float* __restrict__ c, int64_t cs, __mmask16 last) {
+  __m512 acc[R][Q];
+  for (int r = 0; r < R; ++r)
+    for (int q = 0; q < Q; ++q) acc[r][q] = _mm512_setzero_ps();
+  for (int64_t k = 0; k < depth; ++k) {
+    const float* bk = b + k * bs;
+    __m512 bv[Q];
+    for (int q = 0; q < Q - 1; ++q) bv[q] = _mm512_loadu_ps(bk + 16 * q);
+    bv[Q - 1] = _mm512_maskz_loadu_ps(last, bk + 16 * (Q - 1));
+    for (int r = 0; r < R; ++r) {
+      const __m512 av = _mm512_set1_ps(a[r * as + k * ak]);
+      for (int q = 0; q < Q; ++q) acc[r][q] = _mm512_fmadd_ps(av, bv[q], acc[r][q]);
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    for (int q = 0; q < Q - 1; ++q) _mm512_storeu_ps(c + r * cs + 16 * q, acc[r][q]);
+    _mm512_mask_storeu_ps(c + r * cs + 16 * (Q - 1), last, acc[r][Q - 1]);
+  }
+}
+
+template <int Q>
+void tile_rows(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, int64_t depth, float* c,
+               int64_t cs, int64_t rows, __mmask16 last) {
+  constexpr int R = 6;  // 6 x 4 accumulators + 4 columns of b fit the 32 vector registers
+  int64_t r = 0;
+  for (; r + R <= rows; r += R) tile<R, Q>(a + r * as, as, ak, b, bs, depth, c + r * cs, cs, last);
+  const float* ar = a + r * as;
+  float* cr = c + r * cs;
+  switch (rows - r) {
+    case 1: tile<1, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
+    case 2: tile<2, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
+    case 3: tile<3, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
+    case 4: tile<4, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
+    case 5: tile<5, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
+    default: break;
+  }
+}
+
+// c [rows, cols] (row stride cs) = A [rows, depth] @ b [depth, cols] (row stride bs), where
+// A[r, k] = a[r * as + k * ak]: each element one ascending chain of fused multiply-adds from zero.
+void chain_matmul(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, float* c, int64_t cs,
+                  int64_t rows, int64_t depth, int64_t cols) {
+  for (int64_t j = 0; j < cols; j += 64) {
+    const int64_t width = std::min<int64_t>(64, cols - j);
+    const int q = int((width + 15) / 16);
+    const __mmask16 last = __mmask16((1u << (width - 16 * (q - 1))) - 1u);
+    switch (q) {
+      case 1: tile_rows<1>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
+      case 2: tile_rows<2>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
+      case 3: tile_rows<3>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
+      default: tile_rows<4>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
+    }
+  }
+}
+// dst [cols, rows] = src [rows, cols] transposed (both contiguous): 16 x 16 blocks in registers,
+// the edges element by element.
+void transpose(const float* __restrict__ src, int64_t rows, int64_t cols, float* __restrict__ dst) {
+  const int64_t rows16 = rows - rows % 16, cols16 = cols - cols % 16;
+  for (int64_t r0 = 0; r0 < rows16; r0 += 16)
+    for (int64_t c0 = 0; c0 < cols16; c0 += 16) {
+      __m512 r[16], t[16];
+      for (int i = 0; i < 16; ++i) r[i] = _mm512_loadu_ps(src + (r0 + i) * cols + c0);
+      for (int i = 0; i < 16; i += 2) {
+        t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
+        t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
+      }
+      for (int i = 0; i < 16; i += 4) {
+        r[i] = _mm512_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
+        r[i + 1] = _mm512_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
+        r[i + 2] = _mm512_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
+        r[i + 3] = _mm512_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
+      }
+      for (int h = 0; h < 2; ++h)
+        for (int i = 0; i < 4; ++i) {
+          t[8 * h + i] = _mm512_shuffle_f32x4(r[8 * h + i], r[8 * h + i + 4], 0x88);
+          t[8 * h + i + 4] = _mm512_shuffle_f32x4(r[8 * h + i], r[8 * h + i + 4], 0xdd);
+        }
+      for (int i = 0; i < 8; ++i) {
+        r[i] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0x88);
+        r[i + 8] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0xdd);
+      }
+      for (int i = 0; i < 16; ++i) _mm512_storeu_ps(dst + (c0 + i) * rows + r0, r[i]);
+    }
+  for (int64_t i = 0; i < rows; ++i)
+    for (int64_t j = (i < rows16 ? cols16 : 0); j < cols; ++j) dst[j * rows + i] = src[i * cols + j];
+}
+#else
+constexpr bool kHasDense = false;  // without AVX-512 dense_elu is bmm + bias_elu
+
+void chain_matmul(const float*, int64_t, int64_t, const float*, int64_t, float*, int64_t, int64_t, int64_t,
+                  int64_t) {}
+void transpose(const float*, int64_t, int64_t, float*) {}
+#endif
+
+// Shapes that take bmm + bias_elu: no AVX-512; a contraction (K forward, N and H backward) longer
+// than kMaxChain; and where torch's bmm does not reach MKL's sgemm or reaches its matrix-vector
+// routine or small-matrix kernels (which sum in other orders): matrices with N * K * H below 400
+// (torch's own loop), fewer than 16 rows (where MKL's input gradient differs) and a dimension of 1.
+bool dense_torch_path(const Tensor& x, const Tensor& w) {
+  const int64_t n = x.size(1), k = x.size(2), h = w.size(2);
+  return !kHasDense || k > kMaxChain || n > kMaxChain || h > kMaxChain || n * k * h < 400 || n < kMinRows ||
+         k == 1 || h == 1;
+}
+
+void check_dense_shapes(const Tensor& x, const Tensor& w, const Tensor& b) {
+  TORCH_CHECK(x.scalar_type() == at::kFloat && w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat,
+              "icil::dense_elu: float32 tensors expected");
+  TORCH_CHECK(x.dim() == 3 && w.dim() == 3 && b.dim() == 3 && w.size(0) == x.size(0) && w.size(1) == x.size(2) &&
+                  b.size(0) == x.size(0) && b.size(1) == 1 && b.size(2) == w.size(2),
+              "icil::dense_elu: x [M, N, K], weight [M, K, H] and bias [M, 1, H] expected, got ", x.sizes(), ", ",
+              w.sizes(), " and ", b.sizes());
+}
+
+// y[m] = elu(x[m] @ w[m] + b[m]) for x [M, N, K], w [M, K, H], b [M, 1, H] (contiguous).
+Tensor dense_elu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
+  const int64_t members = x.size(0), rows = x.size(1), depth = x.size(2), width = w.size(2);
+  Tensor y = at::empty({members, rows, width}, x.options());
+  const float* xp = x.const_data_ptr<float>();
+  const float* wp = w.const_data_ptr<float>();
+  const float* bp = b.const_data_ptr<float>();
+  float* yp = y.mutable_data_ptr<float>();
+  at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t m = begin; m < end; ++m) {
+      float* __restrict__ ym = yp + m * rows * width;
+      chain_matmul(xp + m * rows * depth, depth, 1, wp + m * depth * width, width, ym, width, rows, depth, width);
+      const float* __restrict__ bm = bp + m * width;
+      for (int64_t i = 0; i < rows; ++i)
+        for (int64_t h = 0; h < width; ++h) ym[i * width + h] = elu(ym[i * width + h] + bm[h]);
+    }
+  });
+  return y;
+}
+
+// From the incoming gradient g [M, N, H], per member: dz = g * elu'(.), db = the sum of dz's rows
+// (row by row), dw = x^T @ dz (chain over rows), dx = dz @ w^T (chain over H); each only if asked.
+std::vector<Tensor> dense_elu_backward(const Tensor& g_in, const Tensor& x, const Tensor& w, const Tensor& y,
+                                       bool need_x, bool need_w, bool need_b) {
+  const Tensor g = g_in.contiguous();
+  const int64_t members = x.size(0), rows = x.size(1), depth = x.size(2), width = w.size(2);
+  Tensor dx = need_x ? at::empty_like(x) : Tensor();
+  Tensor dw = need_w ? at::empty_like(w) : Tensor();
+  Tensor db = need_b ? at::empty({members, 1, width}, x.options()) : Tensor();
+  const float* gp = g.const_data_ptr<float>();
+  const float* xp = x.const_data_ptr<float>();
+  const float* wp = w.const_data_ptr<float>();
+  const float* yp = y.const_data_ptr<float>();
+  at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> dz(rows * width), wt(need_x ? width * depth : 0), sums(width);
+    for (int64_t m = begin; m < end; ++m) {
+      const float* __restrict__ gm = gp + m * rows * width;
+      const float* __restrict__ ym = yp + m * rows * width;
+      float* __restrict__ dzm = dz.data();
+      float* __restrict__ dbm = need_b ? db.mutable_data_ptr<float>() + m * width : sums.data();
+      for (int64_t h = 0; h < width; ++h) dbm[h] = 0.0f;
+      for (int64_t i = 0; i < rows; ++i)
+        for (int64_t h = 0; h < width; ++h) {
+          const float d = gm[i * width + h] * elu_slope(ym[i * width + h]);
+          dzm[i * width + h] = d;
+          dbm[h] += d;
+        }
+      const float* xm = xp + m * rows * depth;
+      if (need_w)  // dw[k, h] = sum over i of x[i, k] dz[i, h]: A = x^T, read at stride depth
+        chain_matmul(xm, 1, depth, dzm, width, dw.mutable_data_ptr<float>() + m * depth * width, width, depth, rows,
+                     width);
+      if (need_x) {  // dx[i, k] = sum over h of dz[i, h] w[k, h]
+        transpose(wp + m * depth * width, depth, width, wt.data());
+        chain_matmul(dzm, width, 1, wt.data(), depth, dx.mutable_data_ptr<float>() + m * rows * depth, depth, rows, width,
+                     depth);
+      }
+    }
+  });
+  return {dx, dw, db};
+}
+
+class DenseELU : public torch::autograd::Function<DenseELU> {
+ public:
+  static Tensor forward(torch::autograd::AutogradContext* ctx, const Tensor& x, const Tensor& w, const Tensor& b) {
+    Tensor y = dense_elu_forward(x.contiguous(), w.contiguous(), b.contiguous());
+    ctx->save_for_backward({x, w, y});
+    return y;
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const Tensor &x = saved[0], &w = saved[1], &y = saved[2];
+    if (at::GradMode::is_enabled()) {
+      // create_graph: the formulas of bmm's backward and bias_elu's, in differentiable ops (the
+      // same ops, so the same bits, as bmm + bias_elu would give), so that second derivatives flow.
+      const Tensor dz = grads[0] * (y.clamp_max(0) + 1);
+      return {dz.bmm(w.transpose(1, 2)), x.transpose(1, 2).bmm(dz), dz.sum(1, /*keepdim=*/true)};
+    }
+    return dense_elu_backward(grads[0], x.contiguous(), w.contiguous(), y, ctx->needs_input_grad(0),
+                              ctx->needs_input_grad(1), ctx->needs_input_grad(2));
+  }
+};
+
+Tensor dense_elu(const Tensor& x, const Tensor& w, const Tensor& b) {
+  check_dense_shapes(x, w, b);
+  if (dense_torch_path(x, w)) return BiasELU::apply(at::bmm(x, w), b);
+  return DenseELU::apply(x, w, b);
+}
+
 }  // namespace
 
-TORCH_LIBRARY(icil, m) { m.def("bias_elu(Tensor z, Tensor bias) -> Tensor"); }
+TORCH_LIBRARY(icil, m) {
+  m.def("bias_elu(Tensor z, Tensor bias) -> Tensor");
+  m.def("dense_elu(Tensor x, Tensor weight, Tensor bias) -> Tensor");
+}
 
-TORCH_LIBRARY_IMPL(icil, CompositeImplicitAutograd, m) { m.impl("bias_elu", bias_elu); }
+TORCH_LIBRARY_IMPL(icil, CompositeImplicitAutograd, m) {
+  m.impl("bias_elu", bias_elu);
+  m.impl("dense_elu", dense_elu);
+}
