@@ -70,10 +70,11 @@ class BatchedMLP(nn.Module):
     """M independent MLPs ``in_dim -> hidden... -> out_dim`` with one activation between layers.
 
     forward: x [M*C, B, in_dim] -> [M*C, B, out_dim] (C = ``copies``, see :class:`BatchedLinear`).
-    Our operators (:mod:`icil.nn.fused`) run two kinds of layer: with ``"elu"`` each hidden layer
-    is ``bmm`` then the fused bias + ELU (the function of ``baddbmm`` + ``nn.ELU`` up to float
-    rounding, in fewer memory passes), and a last layer of at most ``fused.NARROW_MAX`` outputs
-    over more than one matrix is ``narrow_linear`` (``baddbmm``'s results, bit for bit, faster).
+    Our operators (:mod:`icil.nn.fused`) run the layers with the results of torch's ``baddbmm`` and
+    ``nn.ELU`` (up to float rounding in the ELU, bit for bit in the matrix products), faster: with
+    ``"elu"`` each hidden layer is ``dense_elu`` (matrix product, bias and ELU in one op), a last
+    layer of at most ``fused.NARROW_MAX`` outputs over more than one matrix is ``narrow_linear``,
+    and a wider one ``dense_linear``.
     """
 
     def __init__(
@@ -101,8 +102,7 @@ class BatchedMLP(nn.Module):
         self.narrow_out = out_dim <= fused.NARROW_MAX
         self.linears: list[BatchedLinear] = layers[::2]  # registered through self.net
         self.activations: list[nn.Module] = layers[1::2]
-        if self.fused_elu or self.narrow_out:
-            fused.load()
+        fused.load()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.linears
@@ -111,8 +111,9 @@ class BatchedMLP(nn.Module):
                 x = torch.ops.icil.dense_elu(x, *layer.matrices())
             else:
                 x = activation(layer(x))
-        if self.narrow_out and x.shape[0] > 1:  # one matrix: torch's own path (narrow_linear would call it)
-            weight, bias = last.matrices()
-            return torch.ops.icil.narrow_linear(x, weight, bias)
+        if not self.narrow_out:
+            return torch.ops.icil.dense_linear(x, *last.matrices())
+        if x.shape[0] > 1:  # one matrix: torch's own path (narrow_linear would call it)
+            return torch.ops.icil.narrow_linear(x, *last.matrices())
         return last(x)
 

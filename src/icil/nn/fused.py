@@ -1,11 +1,13 @@
 """Our C++ operators for member-batched layers, compiled on first use.
 
-- ``bias_elu(z, bias)`` (``fused_elu.cpp``) = ``elu(z + bias)`` for z [M, N, H] and bias [M, 1, H],
+- ``bias_elu(z, bias)`` (``dense_layers.cpp``) = ``elu(z + bias)`` for z [M, N, H] and bias [M, 1, H],
   with its own autograd node: the forward and the backward are one memory pass each, where
   torch's ``baddbmm`` + ``elu`` take four and evaluate expm1 twice.
-- ``dense_elu(x, weight, bias)`` (``fused_elu.cpp``) = ``bias_elu(bmm(x, weight), bias)``, bit for bit,
+- ``dense_elu(x, weight, bias)`` (``dense_layers.cpp``) = ``bias_elu(bmm(x, weight), bias)``, bit for bit,
   for a whole hidden layer: member by member, so that the pre-activations and the gradients stay in
   the cache between the matrix products and the activation (forward and backward one op each).
+- ``dense_linear(x, weight, bias)`` (``dense_layers.cpp``) = ``baddbmm(bias, x, weight)``, bit for bit,
+  for a last layer wider than ``NARROW_MAX``, with the same loops.
 - ``narrow_linear(x, weight, bias)`` (``narrow_linear.cpp``) = ``baddbmm(bias, x, weight)`` for
   x [M, N, K], weight [M, K, O <= 4], bias [M, 1, O]: a network's last layer, whose narrow
   matrix products (forward and backward) MKL runs slowly; same bits as MKL.
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-SOURCES = [Path(__file__).with_name(name) for name in ("fused_elu.cpp", "narrow_linear.cpp")]
+SOURCES = [Path(__file__).with_name(name) for name in ("dense_layers.cpp", "narrow_linear.cpp")]
 EXTENSION = f"icil_fused_{torch.backends.cpu.get_cpu_capability().lower()}"
 """Named by the CPU's vector capability: a cache shared by machines of different CPUs keeps one
 -march=native build for each."""
@@ -46,8 +48,8 @@ def _ensure_ninja_on_path() -> None:
 
 
 def load() -> None:
-    """Build (first time only) and load the operators ``torch.ops.icil.bias_elu``, ``dense_elu`` and
-    ``narrow_linear``."""
+    """Build (first time only) and load the operators ``torch.ops.icil.bias_elu``, ``dense_elu``,
+    ``dense_linear`` and ``narrow_linear``."""
     global _loaded
     if _loaded:
         return
@@ -73,6 +75,12 @@ def dense_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torc
     """elu(x @ weight + bias): x [M, N, K], weight [M, K, H], bias [M, 1, H] -> [M, N, H] (float32)."""
     load()
     return torch.ops.icil.dense_elu(x, weight, bias)
+
+
+def dense_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """x @ weight + bias: x [M, N, K], weight [M, K, O], bias [M, 1, O] -> [M, N, O] (float32)."""
+    load()
+    return torch.ops.icil.dense_linear(x, weight, bias)
 
 
 def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

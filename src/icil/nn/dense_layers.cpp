@@ -27,6 +27,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <array>
 #include <bit>
 #include <cmath>
 #include <cstdint>
@@ -267,12 +268,12 @@ bool dense_torch_path(const Tensor& x, const Tensor& w) {
          k == 1 || h == 1;
 }
 
-void check_dense_shapes(const Tensor& x, const Tensor& w, const Tensor& b) {
+void check_dense_shapes(const Tensor& x, const Tensor& w, const Tensor& b, const char* op) {
   TORCH_CHECK(x.scalar_type() == at::kFloat && w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat,
-              "icil::dense_elu: float32 tensors expected");
+              "icil::", op, ": float32 tensors expected");
   TORCH_CHECK(x.dim() == 3 && w.dim() == 3 && b.dim() == 3 && w.size(0) == x.size(0) && w.size(1) == x.size(2) &&
                   b.size(0) == x.size(0) && b.size(1) == 1 && b.size(2) == w.size(2),
-              "icil::dense_elu: x [M, N, K], weight [M, K, H] and bias [M, 1, H] expected, got ", x.sizes(), ", ",
+              "icil::", op, ": x [M, N, K], weight [M, K, H] and bias [M, 1, H] expected, got ", x.sizes(), ", ",
               w.sizes(), " and ", b.sizes());
 }
 
@@ -361,9 +362,89 @@ class DenseELU : public torch::autograd::Function<DenseELU> {
 };
 
 Tensor dense_elu(const Tensor& x, const Tensor& w, const Tensor& b) {
-  check_dense_shapes(x, w, b);
+  check_dense_shapes(x, w, b, "dense_elu");
   if (dense_torch_path(x, w)) return BiasELU::apply(at::bmm(x, w), b);
   return DenseELU::apply(x, w, b);
+}
+
+// ---- dense_linear: a network's last layer without activation, as baddbmm ----
+
+// out[m] = x[m] @ w[m] + b[m] (the chain, then the bias added: baddbmm's rounding).
+Tensor dense_linear_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
+  const int64_t members = x.size(0), rows = x.size(1), depth = x.size(2), width = w.size(2);
+  Tensor out = at::empty({members, rows, width}, x.options());
+  const float* xp = x.const_data_ptr<float>();
+  const float* wp = w.const_data_ptr<float>();
+  const float* bp = b.const_data_ptr<float>();
+  float* op = out.mutable_data_ptr<float>();
+  at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t m = begin; m < end; ++m) {
+      float* __restrict__ om = op + m * rows * width;
+      chain_matmul(xp + m * rows * depth, depth, 1, wp + m * depth * width, width, om, width, rows, depth, width);
+      const float* __restrict__ bm = bp + m * width;
+      for (int64_t i = 0; i < rows; ++i)
+        for (int64_t h = 0; h < width; ++h) om[i * width + h] += bm[h];
+    }
+  });
+  return out;
+}
+
+// dw = x^T @ g and dx = g @ w^T per member (g contiguous), each only if asked.
+std::tuple<Tensor, Tensor> linear_backward(const Tensor& g, const Tensor& x, const Tensor& w, bool need_x,
+                                           bool need_w) {
+  const int64_t members = x.size(0), rows = x.size(1), depth = x.size(2), width = w.size(2);
+  Tensor dx = need_x ? at::empty_like(x) : Tensor();
+  Tensor dw = need_w ? at::empty_like(w) : Tensor();
+  const float* gp = g.const_data_ptr<float>();
+  const float* xp = x.const_data_ptr<float>();
+  const float* wp = w.const_data_ptr<float>();
+  at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> wt(need_x ? width * depth : 0);
+    for (int64_t m = begin; m < end; ++m) {
+      const float* gm = gp + m * rows * width;
+      if (need_w)
+        chain_matmul(xp + m * rows * depth, 1, depth, gm, width, dw.mutable_data_ptr<float>() + m * depth * width,
+                     width, depth, rows, width);
+      if (need_x) {
+        transpose(wp + m * depth * width, depth, width, wt.data());
+        chain_matmul(gm, width, 1, wt.data(), depth, dx.mutable_data_ptr<float>() + m * rows * depth, depth, rows,
+                     width, depth);
+      }
+    }
+  });
+  return {dx, dw};
+}
+
+class DenseLinear : public torch::autograd::Function<DenseLinear> {
+ public:
+  static Tensor forward(torch::autograd::AutogradContext* ctx, const Tensor& x, const Tensor& w, const Tensor& b) {
+    ctx->save_for_backward({x, w});
+    return dense_linear_forward(x.contiguous(), w.contiguous(), b.contiguous());
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const Tensor &x = saved[0], &w = saved[1], &grad = grads[0];
+    const std::array<int64_t, 3> bias_shape{w.size(0), 1, w.size(2)};
+    const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(grad, at::IntArrayRef(bias_shape))
+                                               : Tensor();  // as baddbmm's backward
+    if (at::GradMode::is_enabled() || !grad.is_contiguous()) {
+      // create_graph, or an expanded gradient (on which torch's bmm may take another path):
+      // baddbmm's own backward formulas, in differentiable ops.
+      return {ctx->needs_input_grad(0) ? grad.bmm(w.transpose(1, 2)) : Tensor(),
+              ctx->needs_input_grad(1) ? x.transpose(1, 2).bmm(grad) : Tensor(), db};
+    }
+    auto [dx, dw] =
+        linear_backward(grad, x.contiguous(), w.contiguous(), ctx->needs_input_grad(0), ctx->needs_input_grad(1));
+    return {dx, dw, db};
+  }
+};
+
+Tensor dense_linear(const Tensor& x, const Tensor& w, const Tensor& b) {
+  check_dense_shapes(x, w, b, "dense_linear");
+  if (dense_torch_path(x, w)) return at::baddbmm(b, x, w);
+  return DenseLinear::apply(x, w, b);
 }
 
 }  // namespace
@@ -371,9 +452,11 @@ Tensor dense_elu(const Tensor& x, const Tensor& w, const Tensor& b) {
 TORCH_LIBRARY(icil, m) {
   m.def("bias_elu(Tensor z, Tensor bias) -> Tensor");
   m.def("dense_elu(Tensor x, Tensor weight, Tensor bias) -> Tensor");
+  m.def("dense_linear(Tensor x, Tensor weight, Tensor bias) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(icil, CompositeImplicitAutograd, m) {
   m.impl("bias_elu", bias_elu);
   m.impl("dense_elu", dense_elu);
+  m.impl("dense_linear", dense_linear);
 }
