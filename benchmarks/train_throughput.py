@@ -149,12 +149,14 @@ def _seconds(fn) -> float:
 
 def _icil_flops_per_member_iteration(job: TrainJob) -> float:
     """Floating-point operations of one ICIL iteration of one member, counted from the layer shapes
-    (every matmul of the forward and backward passes; elementwise work is not counted)."""
+    (every matmul of the forward and backward passes; elementwise work is not counted). torch's
+    counter sees torch's own products only, so the layers run as those (same numbers) while it counts."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from icil.data import demos as demo_io
     from icil.ebm import load_energy
     from icil.methods.registry import build_method
+    from icil.nn.batched import reference_layers
     from icil.training import MemberData, MinibatchSampler
 
     members = job.members[:1]
@@ -162,7 +164,7 @@ def _icil_flops_per_member_iteration(job: TrainJob) -> float:
     method.set_energy_model(load_energy(job.energy_path, [m.seed for m in members]))
     data = MemberData.from_demos(demo_io.load(job.demos_path), members, job.pool_stride)
     batch = MinibatchSampler(data, members, job.train.batch_size // job.task.n_envs).sample()
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False) as counter, reference_layers():
         method.train_step(batch, 0)
     return float(counter.get_total_flops())
 

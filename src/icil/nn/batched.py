@@ -8,8 +8,9 @@ m's own gradient.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
@@ -17,6 +18,21 @@ from torch import nn
 from icil.nn import fused
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+_reference = False
+
+
+@contextlib.contextmanager
+def reference_layers() -> Iterator[None]:
+    """Inside: every :class:`BatchedMLP` runs torch's matrix products (``bmm`` + ``bias_elu``,
+    ``baddbmm``) instead of our layer operators, which give the same numbers, bit for bit. torch's
+    FLOP counter sees only torch's products (the benchmark counts with it); tests compare with it."""
+    global _reference
+    before, _reference = _reference, True
+    try:
+        yield
+    finally:
+        _reference = before
 
 
 def member_generators(seeds: Sequence[int]) -> list[torch.Generator]:
@@ -71,10 +87,10 @@ class BatchedMLP(nn.Module):
 
     forward: x [M*C, B, in_dim] -> [M*C, B, out_dim] (C = ``copies``, see :class:`BatchedLinear`).
     Our operators (:mod:`icil.nn.fused`) run the layers with the results of torch's ``baddbmm`` and
-    ``nn.ELU`` (up to float rounding in the ELU, bit for bit in the matrix products), faster: with
-    ``"elu"`` each hidden layer is ``dense_elu`` (matrix product, bias and ELU in one op), a last
-    layer of at most ``fused.NARROW_MAX`` outputs over more than one matrix is ``narrow_linear``,
-    and a wider one ``dense_linear``.
+    ``nn.ELU`` / ``nn.ReLU`` (up to float rounding in the ELU, bit for bit otherwise), faster: a
+    hidden layer is ``dense_elu`` or ``dense_relu`` (matrix product, bias and activation in one op;
+    tanh stays torch's), a last layer of at most ``fused.NARROW_MAX`` outputs over more than one
+    matrix is ``narrow_linear``, and a wider one ``dense_linear``.
     """
 
     def __init__(
@@ -98,7 +114,7 @@ class BatchedMLP(nn.Module):
         self.net = nn.Sequential(*layers)
         self.in_dim = in_dim
         self.out_dim = out_dim
-        self.fused_elu = activation == "elu"
+        self.activation = activation
         self.narrow_out = out_dim <= fused.NARROW_MAX
         self.linears: list[BatchedLinear] = layers[::2]  # registered through self.net
         self.activations: list[nn.Module] = layers[1::2]
@@ -106,9 +122,19 @@ class BatchedMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.linears
+        if _reference:
+            for layer, activation in zip(hidden, self.activations):
+                if self.activation == "elu":
+                    weight, bias = layer.matrices()
+                    x = fused.bias_elu(torch.bmm(x, weight), bias)
+                else:
+                    x = activation(layer(x))
+            return last(x)
         for layer, activation in zip(hidden, self.activations):
-            if self.fused_elu:
+            if self.activation == "elu":
                 x = torch.ops.icil.dense_elu(x, *layer.matrices())
+            elif self.activation == "relu":
+                x = torch.ops.icil.dense_relu(x, *layer.matrices())
             else:
                 x = activation(layer(x))
         if not self.narrow_out:

@@ -1,8 +1,10 @@
-// Fused ELU layers for member-batched networks (alpha = 1, float32):
+// Dense layers of member-batched networks (float32, ELU with alpha = 1):
 // - bias_elu(z, bias) = elu(z + bias): one memory pass forward, one backward;
 // - dense_elu(x, weight, bias) = elu(x @ weight + bias): the whole hidden layer, member by member,
 //   so that a member's pre-activations and gradients stay in the core's cache between the matrix
-//   products and the activation (torch's bmm + bias_elu write and re-read them in memory).
+//   products and the activation (torch's bmm + bias_elu write and re-read them in memory);
+// - dense_relu(x, weight, bias) = relu(baddbmm(bias, x, weight)), the same for ReLU layers;
+// - dense_linear(x, weight, bias) = baddbmm(bias, x, weight), a last layer without activation.
 //
 // torch's ELU evaluates expm1 through SLEEF (about 7x the cost of exp here) and its backward
 // evaluates it again; with the bias add of baddbmm that is four memory passes per hidden layer.
@@ -15,11 +17,11 @@
 // ELU(x) = x for x > 0, exp(x) - 1 otherwise (alpha = 1). Its derivative is 1 for x > 0 and
 // exp(x) = ELU(x) + 1 otherwise, so the backward needs only y: dz = g * (min(y, 0) + 1).
 //
-// dense_elu's matrix products reproduce MKL's (torch's bmm) bit for bit: for these shapes MKL
+// The dense ops' matrix products reproduce MKL's (torch's bmm) bit for bit: for these shapes MKL
 // computes each output element as one chain of fused multiply-adds over the contraction index in
 // ascending order, starting from zero (see narrow_linear.cpp), and so does the register-tiled loop
-// below; its results are therefore those of bmm + bias_elu, forward and backward
-// (tests/test_dense_elu.py checks the bits). Shapes on which torch does not call MKL's sgemm, or
+// below; their results are therefore torch's, forward and backward (tests/test_dense_layers.py
+// checks the bits). Shapes on which torch does not call MKL's sgemm, or
 // on which MKL may split the chain, take bmm + bias_elu themselves.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -338,12 +340,19 @@ std::vector<Tensor> dense_elu_backward(const Tensor& g_in, const Tensor& x, cons
   return {dx, dw, db};
 }
 
+// y = forward(x, w, b) on contiguous inputs; saves (x, w, y) for the backward.
+template <typename Forward>
+Tensor forward_saving_output(torch::autograd::AutogradContext* ctx, const Tensor& x, const Tensor& w, const Tensor& b,
+                             Forward forward) {
+  Tensor y = forward(x.contiguous(), w.contiguous(), b.contiguous());
+  ctx->save_for_backward({x, w, y});
+  return y;
+}
+
 class DenseELU : public torch::autograd::Function<DenseELU> {
  public:
   static Tensor forward(torch::autograd::AutogradContext* ctx, const Tensor& x, const Tensor& w, const Tensor& b) {
-    Tensor y = dense_elu_forward(x.contiguous(), w.contiguous(), b.contiguous());
-    ctx->save_for_backward({x, w, y});
-    return y;
+    return forward_saving_output(ctx, x, w, b, dense_elu_forward);
   }
 
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
@@ -447,16 +456,62 @@ Tensor dense_linear(const Tensor& x, const Tensor& w, const Tensor& b) {
   return DenseLinear::apply(x, w, b);
 }
 
+// ---- dense_relu: a hidden layer with ReLU, as baddbmm + torch.relu ----
+
+// torch's relu (clamp_min at 0): NaN and -0 pass through, as the vector max(0, v) does.
+inline float relu(float v) { return 0.0f > v ? 0.0f : v; }
+
+// y[m] = relu(x[m] @ w[m] + b[m]) (baddbmm's rounding, then relu).
+Tensor dense_relu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
+  Tensor y = dense_linear_forward(x, w, b);
+  float* __restrict__ yp = y.mutable_data_ptr<float>();
+  const int64_t n = y.numel();
+  for (int64_t i = 0; i < n; ++i) yp[i] = relu(yp[i]);
+  return y;
+}
+
+class DenseReLU : public torch::autograd::Function<DenseReLU> {
+ public:
+  static Tensor forward(torch::autograd::AutogradContext* ctx, const Tensor& x, const Tensor& w, const Tensor& b) {
+    return forward_saving_output(ctx, x, w, b, dense_relu_forward);
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const Tensor &x = saved[0], &w = saved[1], &y = saved[2];
+    // relu's backward (torch's threshold_backward: zero where y <= 0), then baddbmm's.
+    const Tensor dz = at::threshold_backward(grads[0], y, 0);
+    const std::array<int64_t, 3> bias_shape{w.size(0), 1, w.size(2)};
+    const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(dz, at::IntArrayRef(bias_shape)) : Tensor();
+    if (at::GradMode::is_enabled() || !dz.is_contiguous()) {
+      return {ctx->needs_input_grad(0) ? dz.bmm(w.transpose(1, 2)) : Tensor(),
+              ctx->needs_input_grad(1) ? x.transpose(1, 2).bmm(dz) : Tensor(), db};
+    }
+    auto [dx, dw] =
+        linear_backward(dz, x.contiguous(), w.contiguous(), ctx->needs_input_grad(0), ctx->needs_input_grad(1));
+    return {dx, dw, db};
+  }
+};
+
+Tensor dense_relu(const Tensor& x, const Tensor& w, const Tensor& b) {
+  check_dense_shapes(x, w, b, "dense_relu");
+  if (dense_torch_path(x, w)) return at::relu(at::baddbmm(b, x, w));
+  return DenseReLU::apply(x, w, b);
+}
+
 }  // namespace
 
 TORCH_LIBRARY(icil, m) {
   m.def("bias_elu(Tensor z, Tensor bias) -> Tensor");
   m.def("dense_elu(Tensor x, Tensor weight, Tensor bias) -> Tensor");
   m.def("dense_linear(Tensor x, Tensor weight, Tensor bias) -> Tensor");
+  m.def("dense_relu(Tensor x, Tensor weight, Tensor bias) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(icil, CompositeImplicitAutograd, m) {
   m.impl("bias_elu", bias_elu);
   m.impl("dense_elu", dense_elu);
   m.impl("dense_linear", dense_linear);
+  m.impl("dense_relu", dense_relu);
 }

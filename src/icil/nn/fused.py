@@ -6,6 +6,8 @@
 - ``dense_elu(x, weight, bias)`` (``dense_layers.cpp``) = ``bias_elu(bmm(x, weight), bias)``, bit for bit,
   for a whole hidden layer: member by member, so that the pre-activations and the gradients stay in
   the cache between the matrix products and the activation (forward and backward one op each).
+- ``dense_relu(x, weight, bias)`` (``dense_layers.cpp``) = ``relu(baddbmm(bias, x, weight))``, bit for
+  bit, the same for a ReLU layer (the energy models).
 - ``dense_linear(x, weight, bias)`` (``dense_layers.cpp``) = ``baddbmm(bias, x, weight)``, bit for bit,
   for a last layer wider than ``NARROW_MAX``, with the same loops.
 - ``narrow_linear(x, weight, bias)`` (``narrow_linear.cpp``) = ``baddbmm(bias, x, weight)`` for
@@ -49,7 +51,7 @@ def _ensure_ninja_on_path() -> None:
 
 def load() -> None:
     """Build (first time only) and load the operators ``torch.ops.icil.bias_elu``, ``dense_elu``,
-    ``dense_linear`` and ``narrow_linear``."""
+    ``dense_relu``, ``dense_linear`` and ``narrow_linear``."""
     global _loaded
     if _loaded:
         return
@@ -75,6 +77,12 @@ def dense_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torc
     """elu(x @ weight + bias): x [M, N, K], weight [M, K, H], bias [M, 1, H] -> [M, N, H] (float32)."""
     load()
     return torch.ops.icil.dense_elu(x, weight, bias)
+
+
+def dense_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """relu(x @ weight + bias): x [M, N, K], weight [M, K, H], bias [M, 1, H] -> [M, N, H] (float32)."""
+    load()
+    return torch.ops.icil.dense_relu(x, weight, bias)
 
 
 def dense_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
