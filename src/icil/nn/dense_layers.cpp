@@ -21,8 +21,8 @@
 // computes each output element as one chain of fused multiply-adds over the contraction index in
 // ascending order, starting from zero (see narrow_linear.cpp), and so does the register-tiled loop
 // below; their results are therefore torch's, forward and backward (tests/test_dense_layers.py
-// checks the bits). Shapes on which torch does not call MKL's sgemm, or
-// on which MKL may split the chain, take bmm + bias_elu themselves.
+// checks the bits). Shapes on which torch does not call MKL's sgemm, or on which MKL may split
+// the chain, run torch's products themselves.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/autograd.h>
@@ -153,7 +153,7 @@ class BiasELU : public torch::autograd::Function<BiasELU> {
 
 Tensor bias_elu(const Tensor& z, const Tensor& bias) { return BiasELU::apply(z, bias); }
 
-// ---- dense_elu: the matrix product and the activation of one hidden layer, member by member ----
+// ---- the dense ops' matrix loops ----
 
 constexpr int64_t kMaxChain = 128;  // longest contraction taken (MKL's single chain, as narrow_linear.cpp)
 constexpr int64_t kMinRows = 16;    // fewest rows taken
@@ -220,6 +220,7 @@ void chain_matmul(const float* a, int64_t as, int64_t ak, const float* b, int64_
     }
   }
 }
+
 // dst [cols, rows] = src [rows, cols] transposed (both contiguous): 16 x 16 blocks in registers,
 // the edges element by element.
 void transpose(const float* __restrict__ src, int64_t rows, int64_t cols, float* __restrict__ dst) {
@@ -253,14 +254,14 @@ void transpose(const float* __restrict__ src, int64_t rows, int64_t cols, float*
     for (int64_t j = (i < rows16 ? cols16 : 0); j < cols; ++j) dst[j * rows + i] = src[i * cols + j];
 }
 #else
-constexpr bool kHasDense = false;  // without AVX-512 dense_elu is bmm + bias_elu
+constexpr bool kHasDense = false;  // without AVX-512 the dense ops run torch's products
 
 void chain_matmul(const float*, int64_t, int64_t, const float*, int64_t, float*, int64_t, int64_t, int64_t,
                   int64_t) {}
 void transpose(const float*, int64_t, int64_t, float*) {}
 #endif
 
-// Shapes that take bmm + bias_elu: no AVX-512; a contraction (K forward, N and H backward) longer
+// Shapes that run torch's products: no AVX-512; a contraction (K forward, N and H backward) longer
 // than kMaxChain; and where torch's bmm does not reach MKL's sgemm or reaches its matrix-vector
 // routine or small-matrix kernels (which sum in other orders): matrices with N * K * H below 400
 // (torch's own loop), fewer than 16 rows (where MKL's input gradient differs) and a dimension of 1.
@@ -278,6 +279,8 @@ void check_dense_shapes(const Tensor& x, const Tensor& w, const Tensor& b, const
               "icil::", op, ": x [M, N, K], weight [M, K, H] and bias [M, 1, H] expected, got ", x.sizes(), ", ",
               w.sizes(), " and ", b.sizes());
 }
+
+// ---- dense_elu: the matrix product and the activation of one hidden layer, member by member ----
 
 // y[m] = elu(x[m] @ w[m] + b[m]) for x [M, N, K], w [M, K, H], b [M, 1, H] (contiguous).
 Tensor dense_elu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
