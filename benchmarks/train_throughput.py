@@ -80,6 +80,22 @@ def _job(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, membe
                     torch_threads=1, energy_path=energy_path)
 
 
+ADAM_BYTES_PER_PARAMETER = 28
+"""Adam's memory traffic per parameter and step: reads parameter, gradient and both moments, writes
+the parameter and both moments (float32)."""
+
+
+def _adam_traffic(job: TrainJob, members: int) -> str:
+    """A line on the method's parameters per member and the bytes Adam streams per step for ``members``."""
+    from icil.methods.registry import build_method
+
+    model = build_method(job.method, job.method_config, job.task, job.train, [job.members[0].seed])
+    per_member = sum(p.numel() for p in model.parameters())
+    mb = per_member * members * ADAM_BYTES_PER_PARAMETER / 1e6
+    return (f"[{job.method}] {per_member} parameters per member; Adam streams {mb:.1f} MB per step for "
+            f"{members} members ({ADAM_BYTES_PER_PARAMETER} bytes per parameter)")
+
+
 def _bench(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member],
            iterations: int, sample: int) -> float:
     """Print one method's timings; returns sequential / batched seconds."""
@@ -127,6 +143,7 @@ def _bench(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, mem
               f"{first:.2f} s ({first / sequential - 1:+.1%} vs measured), speedup {first / batched:.2f}")
     print(f"[{method}] sequential setup per call {np.mean(seq_setups):.3f} s (excluded; "
           f"{np.mean(seq_setups) * n:.2f} s for {n} calls)")
+    print(_adam_traffic(job, n))
     print(f"[{method}] same results check: max |loss_sequential - loss_batched| over {len(timed)} members "
           f"= {max_diff:.2e}")
     print(f"speedup_vs_sequential[{method}]: {speedup:.2f}")
@@ -184,6 +201,7 @@ def _bench_icil(demos_path: Path, energy_path: Path, task: TaskSpec, members: li
           f"(process start-up and setup excluded: {setup:.2f} s measured by an iterations=1 call)")
     print(f"[icil] {flops / 1e6:.2f} MFLOP per member-iteration (matmuls, forward + backward); "
           f"GEMM peak {peak / 1e9:.1f} GFLOP/s ({workers} cores x one 2048^3 sgemm each)")
+    print(_adam_traffic(job, -(-len(members) // workers)) + " (one process)")
     print(f"icil_member_iterations_per_s: {rate:.0f}")
     print(f"icil_speedup_vs_released: {rate / RELEASED_ICIL_MEMBER_ITERATIONS_PER_S:.2f}")
     print(f"icil_fraction_of_gemm_peak: {flops * rate / peak:.3f}")

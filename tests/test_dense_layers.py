@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from icil.nn.batched import BatchedMLP, member_generators, reference_layers
-from icil.nn.fused import bias_elu, dense_elu, dense_linear, dense_relu
+from icil.nn.fused import DENSE_ACTIVATIONS, bias_elu, dense_op
 
 SHAPES = [  # (members, rows, inputs, hidden): the networks' layers, then edges of the tile loops
     (3, 64, 7, 64), (3, 64, 64, 64), (4, 32, 64, 64), (3, 128, 32, 64), (2, 64, 18, 64), (2, 64, 16, 64),
@@ -33,11 +33,9 @@ def reference(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torc
     return bias_elu(torch.bmm(x, weight), bias)
 
 
-OPERATORS = {  # ours -> torch's
-    "dense_elu": (dense_elu, reference),
-    "dense_relu": (dense_relu, lambda x, w, b: torch.relu(torch.baddbmm(b, x, w))),
-    "dense_linear": (dense_linear, lambda x, w, b: torch.baddbmm(b, x, w)),
-}
+TORCH_LAYERS = {"elu": reference, "relu": lambda x, w, b: torch.relu(torch.baddbmm(b, x, w)),
+                "linear": lambda x, w, b: torch.baddbmm(b, x, w)}
+OPERATORS = {f"dense_{a}": (dense_op(a), TORCH_LAYERS[a]) for a in DENSE_ACTIVATIONS}  # ours, torch's
 
 
 @pytest.mark.parametrize("op", OPERATORS)
@@ -141,3 +139,8 @@ def test_reference_layers_are_torchs_ops() -> None:
     with FlopCounterMode(display=False) as counter, reference_layers():
         mlp(x)
     assert counter.get_total_flops() == 2 * 2 * 64 * (7 * 64 + 64 * 64 + 64 * 16)
+
+
+def test_unknown_dense_activation_is_named() -> None:
+    with pytest.raises(ValueError, match="'tanh'"):
+        dense_op("tanh")

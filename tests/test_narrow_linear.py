@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from icil.nn.batched import BatchedMLP, member_generators
+from icil.nn.batched import BatchedMLP, member_generators, reference_layers
 from icil.nn.fused import NARROW_MAX, narrow_linear
 
 SHAPES = [  # (members, rows, width, outputs)
@@ -67,17 +67,18 @@ def test_bad_shapes_are_named(shapes, message) -> None:
 
 
 @pytest.mark.parametrize("activation", ["elu", "relu", "tanh"])
-def test_mlp_last_layer_is_baddbmm(activation: str) -> None:
-    """BatchedMLP's narrow last layer gives what its BatchedLinear (baddbmm) gives, bit for bit."""
-    net = BatchedMLP(7, 2, [64, 64], activation, member_generators([1, 2, 3]))
-    assert net.narrow_out
-    x = torch.randn(3, 64, 7, generator=torch.Generator().manual_seed(2))
+@pytest.mark.parametrize("members", [1, 3])
+def test_mlp_last_layer_is_baddbmm(activation: str, members: int) -> None:
+    """BatchedMLP's narrow last layer gives what torch's layers (baddbmm) give, bit for bit."""
+    net = BatchedMLP(7, 2, [64, 64], activation, member_generators(range(1, members + 1)))
+    assert net.last_op is torch.ops.icil.narrow_linear
+    x = torch.randn(members, 64, 7, generator=torch.Generator().manual_seed(2))
 
     def run() -> list[torch.Tensor]:
         out = net(x)
         return [out, *torch.autograd.grad(out.pow(2).sum(), list(net.parameters()))]
 
     ours = run()
-    net.narrow_out = False
-    reference = run()
+    with reference_layers():
+        reference = run()
     assert all(torch.equal(a, b) for a, b in zip(ours, reference))

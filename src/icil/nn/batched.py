@@ -89,8 +89,8 @@ class BatchedMLP(nn.Module):
     Our operators (:mod:`icil.nn.fused`) run the layers with the results of torch's ``baddbmm`` and
     ``nn.ELU`` / ``nn.ReLU`` (up to float rounding in the ELU, bit for bit otherwise), faster: a
     hidden layer is ``dense_elu`` or ``dense_relu`` (matrix product, bias and activation in one op;
-    tanh stays torch's), a last layer of at most ``fused.NARROW_MAX`` outputs over more than one
-    matrix is ``narrow_linear``, and a wider one ``dense_linear``.
+    tanh stays torch's), a last layer of at most ``fused.NARROW_MAX`` outputs is ``narrow_linear``,
+    and a wider one ``dense_linear``.
     """
 
     def __init__(
@@ -115,31 +115,22 @@ class BatchedMLP(nn.Module):
         self.in_dim = in_dim
         self.out_dim = out_dim
         self.activation = activation
-        self.narrow_out = out_dim <= fused.NARROW_MAX
         self.linears: list[BatchedLinear] = layers[::2]  # registered through self.net
         self.activations: list[nn.Module] = layers[1::2]
         fused.load()
+        self.hidden_op = fused.dense_op(activation) if activation in fused.DENSE_ACTIVATIONS else None
+        self.last_op = torch.ops.icil.narrow_linear if out_dim <= fused.NARROW_MAX else fused.dense_op("linear")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.linears
-        if _reference:
-            for layer, activation in zip(hidden, self.activations):
-                if self.activation == "elu":
-                    weight, bias = layer.matrices()
-                    x = fused.bias_elu(torch.bmm(x, weight), bias)
-                else:
-                    x = activation(layer(x))
-            return last(x)
         for layer, activation in zip(hidden, self.activations):
-            if self.activation == "elu":
-                x = torch.ops.icil.dense_elu(x, *layer.matrices())
-            elif self.activation == "relu":
-                x = torch.ops.icil.dense_relu(x, *layer.matrices())
+            if self.hidden_op is not None and not _reference:
+                x = self.hidden_op(x, *layer.matrices())
+            elif self.activation == "elu":  # torch's bmm + our bias_elu, the numbers of dense_elu
+                weight, bias = layer.matrices()
+                x = fused.bias_elu(torch.bmm(x, weight), bias)
             else:
                 x = activation(layer(x))
-        if not self.narrow_out:
-            return torch.ops.icil.dense_linear(x, *last.matrices())
-        if x.shape[0] > 1:  # one matrix: torch's own path (narrow_linear would call it)
-            return torch.ops.icil.narrow_linear(x, *last.matrices())
-        return last(x)
-
+        if _reference:
+            return last(x)
+        return self.last_op(x, *last.matrices())

@@ -282,8 +282,10 @@ void check_dense_shapes(const Tensor& x, const Tensor& w, const Tensor& b, const
 
 // ---- dense_elu: the matrix product and the activation of one hidden layer, member by member ----
 
-// y[m] = elu(x[m] @ w[m] + b[m]) for x [M, N, K], w [M, K, H], b [M, 1, H] (contiguous).
-Tensor dense_elu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
+// y[m] = act(x[m] @ w[m] + b[m]) for x [M, N, K], w [M, K, H], b [M, 1, H] (contiguous): the chain,
+// then the bias added (baddbmm's rounding), then the activation, member by member while in cache.
+template <typename Activation>
+Tensor affine_forward(const Tensor& x, const Tensor& w, const Tensor& b, Activation act) {
   const int64_t members = x.size(0), rows = x.size(1), depth = x.size(2), width = w.size(2);
   Tensor y = at::empty({members, rows, width}, x.options());
   const float* xp = x.const_data_ptr<float>();
@@ -296,10 +298,25 @@ Tensor dense_elu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
       chain_matmul(xp + m * rows * depth, depth, 1, wp + m * depth * width, width, ym, width, rows, depth, width);
       const float* __restrict__ bm = bp + m * width;
       for (int64_t i = 0; i < rows; ++i)
-        for (int64_t h = 0; h < width; ++h) ym[i * width + h] = elu(ym[i * width + h] + bm[h]);
+        for (int64_t h = 0; h < width; ++h) ym[i * width + h] = act(ym[i * width + h] + bm[h]);
     }
   });
   return y;
+}
+
+Tensor dense_elu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
+  return affine_forward(x, w, b, [](float v) { return elu(v); });
+}
+
+// One member's dw = x^T @ dz (chain over rows) and dx = dz @ w^T (chain over H), each where its
+// pointer is set; x [N, K], w [K, H], dz [N, H], wt a [H, K] scratch for w transposed.
+inline void member_grads(const float* xm, const float* wm, const float* dzm, float* dwm, float* dxm, float* wt,
+                         int64_t rows, int64_t depth, int64_t width) {
+  if (dwm) chain_matmul(xm, 1, depth, dzm, width, dwm, width, depth, rows, width);  // A = x^T, stride depth
+  if (dxm) {
+    transpose(wm, depth, width, wt);
+    chain_matmul(dzm, width, 1, wt, depth, dxm, depth, rows, width, depth);
+  }
 }
 
 // From the incoming gradient g [M, N, H], per member: dz = g * elu'(.), db = the sum of dz's rows
@@ -329,15 +346,9 @@ std::vector<Tensor> dense_elu_backward(const Tensor& g_in, const Tensor& x, cons
           dzm[i * width + h] = d;
           dbm[h] += d;
         }
-      const float* xm = xp + m * rows * depth;
-      if (need_w)  // dw[k, h] = sum over i of x[i, k] dz[i, h]: A = x^T, read at stride depth
-        chain_matmul(xm, 1, depth, dzm, width, dw.mutable_data_ptr<float>() + m * depth * width, width, depth, rows,
-                     width);
-      if (need_x) {  // dx[i, k] = sum over h of dz[i, h] w[k, h]
-        transpose(wp + m * depth * width, depth, width, wt.data());
-        chain_matmul(dzm, width, 1, wt.data(), depth, dx.mutable_data_ptr<float>() + m * rows * depth, depth, rows, width,
-                     depth);
-      }
+      member_grads(xp + m * rows * depth, wp + m * depth * width, dzm,
+                   need_w ? dw.mutable_data_ptr<float>() + m * depth * width : nullptr,
+                   need_x ? dx.mutable_data_ptr<float>() + m * rows * depth : nullptr, wt.data(), rows, depth, width);
     }
   });
   return {dx, dw, db};
@@ -381,24 +392,8 @@ Tensor dense_elu(const Tensor& x, const Tensor& w, const Tensor& b) {
 
 // ---- dense_linear: a network's last layer without activation, as baddbmm ----
 
-// out[m] = x[m] @ w[m] + b[m] (the chain, then the bias added: baddbmm's rounding).
 Tensor dense_linear_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
-  const int64_t members = x.size(0), rows = x.size(1), depth = x.size(2), width = w.size(2);
-  Tensor out = at::empty({members, rows, width}, x.options());
-  const float* xp = x.const_data_ptr<float>();
-  const float* wp = w.const_data_ptr<float>();
-  const float* bp = b.const_data_ptr<float>();
-  float* op = out.mutable_data_ptr<float>();
-  at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t m = begin; m < end; ++m) {
-      float* __restrict__ om = op + m * rows * width;
-      chain_matmul(xp + m * rows * depth, depth, 1, wp + m * depth * width, width, om, width, rows, depth, width);
-      const float* __restrict__ bm = bp + m * width;
-      for (int64_t i = 0; i < rows; ++i)
-        for (int64_t h = 0; h < width; ++h) om[i * width + h] += bm[h];
-    }
-  });
-  return out;
+  return affine_forward(x, w, b, [](float v) { return v; });
 }
 
 // dw = x^T @ g and dx = g @ w^T per member (g contiguous), each only if asked.
@@ -412,19 +407,26 @@ std::tuple<Tensor, Tensor> linear_backward(const Tensor& g, const Tensor& x, con
   const float* wp = w.const_data_ptr<float>();
   at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
     std::vector<float> wt(need_x ? width * depth : 0);
-    for (int64_t m = begin; m < end; ++m) {
-      const float* gm = gp + m * rows * width;
-      if (need_w)
-        chain_matmul(xp + m * rows * depth, 1, depth, gm, width, dw.mutable_data_ptr<float>() + m * depth * width,
-                     width, depth, rows, width);
-      if (need_x) {
-        transpose(wp + m * depth * width, depth, width, wt.data());
-        chain_matmul(gm, width, 1, wt.data(), depth, dx.mutable_data_ptr<float>() + m * rows * depth, depth, rows,
-                     width, depth);
-      }
-    }
+    for (int64_t m = begin; m < end; ++m)
+      member_grads(xp + m * rows * depth, wp + m * depth * width, gp + m * rows * width,
+                   need_w ? dw.mutable_data_ptr<float>() + m * depth * width : nullptr,
+                   need_x ? dx.mutable_data_ptr<float>() + m * rows * depth : nullptr, wt.data(), rows, depth, width);
   });
   return {dx, dw};
+}
+
+// baddbmm's backward from the gradient g of its output: db = g summed to the bias (torch's sum, as
+// baddbmm's), dx and dw from the loops, or, with create_graph or an expanded g (on which torch's
+// bmm may take another path), baddbmm's own formulas in differentiable ops.
+torch::autograd::variable_list affine_backward(torch::autograd::AutogradContext* ctx, const Tensor& g,
+                                               const Tensor& x, const Tensor& w) {
+  const std::array<int64_t, 3> bias_shape{w.size(0), 1, w.size(2)};
+  const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(g, at::IntArrayRef(bias_shape)) : Tensor();
+  if (at::GradMode::is_enabled() || !g.is_contiguous())
+    return {ctx->needs_input_grad(0) ? g.bmm(w.transpose(1, 2)) : Tensor(),
+            ctx->needs_input_grad(1) ? x.transpose(1, 2).bmm(g) : Tensor(), db};
+  auto [dx, dw] = linear_backward(g, x.contiguous(), w.contiguous(), ctx->needs_input_grad(0), ctx->needs_input_grad(1));
+  return {dx, dw, db};
 }
 
 class DenseLinear : public torch::autograd::Function<DenseLinear> {
@@ -437,19 +439,7 @@ class DenseLinear : public torch::autograd::Function<DenseLinear> {
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
     const auto saved = ctx->get_saved_variables();
-    const Tensor &x = saved[0], &w = saved[1], &grad = grads[0];
-    const std::array<int64_t, 3> bias_shape{w.size(0), 1, w.size(2)};
-    const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(grad, at::IntArrayRef(bias_shape))
-                                               : Tensor();  // as baddbmm's backward
-    if (at::GradMode::is_enabled() || !grad.is_contiguous()) {
-      // create_graph, or an expanded gradient (on which torch's bmm may take another path):
-      // baddbmm's own backward formulas, in differentiable ops.
-      return {ctx->needs_input_grad(0) ? grad.bmm(w.transpose(1, 2)) : Tensor(),
-              ctx->needs_input_grad(1) ? x.transpose(1, 2).bmm(grad) : Tensor(), db};
-    }
-    auto [dx, dw] =
-        linear_backward(grad, x.contiguous(), w.contiguous(), ctx->needs_input_grad(0), ctx->needs_input_grad(1));
-    return {dx, dw, db};
+    return affine_backward(ctx, grads[0], saved[0], saved[1]);
   }
 };
 
@@ -464,13 +454,8 @@ Tensor dense_linear(const Tensor& x, const Tensor& w, const Tensor& b) {
 // torch's relu (clamp_min at 0): NaN and -0 pass through, as the vector max(0, v) does.
 inline float relu(float v) { return 0.0f > v ? 0.0f : v; }
 
-// y[m] = relu(x[m] @ w[m] + b[m]) (baddbmm's rounding, then relu).
 Tensor dense_relu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
-  Tensor y = dense_linear_forward(x, w, b);
-  float* __restrict__ yp = y.mutable_data_ptr<float>();
-  const int64_t n = y.numel();
-  for (int64_t i = 0; i < n; ++i) yp[i] = relu(yp[i]);
-  return y;
+  return affine_forward(x, w, b, [](float v) { return relu(v); });
 }
 
 class DenseReLU : public torch::autograd::Function<DenseReLU> {
@@ -482,18 +467,8 @@ class DenseReLU : public torch::autograd::Function<DenseReLU> {
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
     const auto saved = ctx->get_saved_variables();
-    const Tensor &x = saved[0], &w = saved[1], &y = saved[2];
     // relu's backward (torch's threshold_backward: zero where y <= 0), then baddbmm's.
-    const Tensor dz = at::threshold_backward(grads[0], y, 0);
-    const std::array<int64_t, 3> bias_shape{w.size(0), 1, w.size(2)};
-    const Tensor db = ctx->needs_input_grad(2) ? at::sum_to(dz, at::IntArrayRef(bias_shape)) : Tensor();
-    if (at::GradMode::is_enabled() || !dz.is_contiguous()) {
-      return {ctx->needs_input_grad(0) ? dz.bmm(w.transpose(1, 2)) : Tensor(),
-              ctx->needs_input_grad(1) ? x.transpose(1, 2).bmm(dz) : Tensor(), db};
-    }
-    auto [dx, dw] =
-        linear_backward(dz, x.contiguous(), w.contiguous(), ctx->needs_input_grad(0), ctx->needs_input_grad(1));
-    return {dx, dw, db};
+    return affine_backward(ctx, at::threshold_backward(grads[0], saved[2], 0), saved[0], saved[1]);
   }
 };
 

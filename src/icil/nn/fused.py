@@ -73,22 +73,17 @@ def bias_elu(z: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     return torch.ops.icil.bias_elu(z, bias)
 
 
-def dense_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """elu(x @ weight + bias): x [M, N, K], weight [M, K, H], bias [M, 1, H] -> [M, N, H] (float32)."""
+DENSE_ACTIVATIONS = ("elu", "relu", "linear")
+"""Activations of the dense layer operators ("linear": none)."""
+
+
+def dense_op(activation: str):
+    """The dense layer operator ``torch.ops.icil.dense_<activation>``, loaded: (x [M, N, K],
+    weight [M, K, H], bias [M, 1, H]) -> activation(x @ weight + bias) [M, N, H] (float32)."""
+    if activation not in DENSE_ACTIVATIONS:
+        raise ValueError(f"no dense operator for {activation!r}; choose from {DENSE_ACTIVATIONS}")
     load()
-    return torch.ops.icil.dense_elu(x, weight, bias)
-
-
-def dense_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """relu(x @ weight + bias): x [M, N, K], weight [M, K, H], bias [M, 1, H] -> [M, N, H] (float32)."""
-    load()
-    return torch.ops.icil.dense_relu(x, weight, bias)
-
-
-def dense_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """x @ weight + bias: x [M, N, K], weight [M, K, O], bias [M, 1, O] -> [M, N, O] (float32)."""
-    load()
-    return torch.ops.icil.dense_linear(x, weight, bias)
+    return getattr(torch.ops.icil, f"dense_{activation}")
 
 
 def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
