@@ -90,7 +90,8 @@ class BatchedMLP(nn.Module):
     ``nn.ELU`` / ``nn.ReLU`` (up to float rounding in the ELU, bit for bit otherwise), faster: a
     hidden layer is ``dense_elu`` or ``dense_relu`` (matrix product, bias and activation in one op;
     tanh stays torch's), a last layer of at most ``fused.NARROW_MAX`` outputs is ``narrow_linear``,
-    and a wider one ``dense_linear``.
+    and a wider one ``dense_linear``; a network of two ELU or ReLU hidden layers (the paper's) is one
+    ``mlp_elu`` / ``mlp_relu``, those layers' composition computed member by member.
     """
 
     def __init__(
@@ -120,8 +121,11 @@ class BatchedMLP(nn.Module):
         fused.load()
         self.hidden_op = fused.dense_op(activation) if activation in fused.DENSE_ACTIVATIONS else None
         self.last_op = torch.ops.icil.narrow_linear if out_dim <= fused.NARROW_MAX else fused.dense_op("linear")
+        self.network_op = fused.network_op(activation) if len(hidden) == 2 else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.network_op is not None and not _reference:
+            return self.network_op(x, *(t for layer in self.linears for t in layer.matrices()))
         *hidden, last = self.linears
         for layer, activation in zip(hidden, self.activations):
             if self.hidden_op is not None and not _reference:

@@ -9,7 +9,7 @@
 // torch's ELU evaluates expm1 through SLEEF (about 7x the cost of exp here) and its backward
 // evaluates it again; with the bias add of baddbmm that is four memory passes per hidden layer.
 //
-// exp is our own (Cephes-style range reduction and polynomial) in plain IEEE single precision,
+// exp is our own (member_kernels.h: Cephes-style range reduction and polynomial) in plain IEEE single precision,
 // compiled with -ffp-contract=off and without -ffast-math: each element is the same sequence of
 // correctly rounded operations whatever the vector width the compiler picks, so results do not
 // depend on the CPU's vector extensions.
@@ -20,9 +20,11 @@
 // The dense ops' matrix products reproduce MKL's (torch's bmm) bit for bit: for these shapes MKL
 // computes each output element as one chain of fused multiply-adds over the contraction index in
 // ascending order, starting from zero (see narrow_linear.cpp), and so does the register-tiled loop
-// below; their results are therefore torch's, forward and backward (tests/test_dense_layers.py
+// of member_kernels.h; their results are therefore torch's, forward and backward (tests/test_dense_layers.py
 // checks the bits). Shapes on which torch does not call MKL's sgemm, or on which MKL may split
 // the chain, run torch's products themselves.
+#include "member_kernels.h"
+
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/autograd.h>
@@ -36,42 +38,10 @@
 #include <tuple>
 #include <vector>
 
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
-
 namespace {
 
 using at::Tensor;
-
-// exp(x) for x <= 0 (NaN stays NaN); below -87 returns exp(-87), which ELU turns into -1 anyway.
-inline float exp_nonpositive(float x) {
-  constexpr float kLog2e = 1.44269504088896341f;
-  constexpr float kRound = 12582912.0f;  // 1.5 * 2^23: adding it rounds to the nearest integer
-  constexpr float kLn2Hi = 0.693359375f;  // ln 2 split in two (Cephes): kLn2Hi * n is exact
-  constexpr float kLn2Lo = -2.12194440e-4f;
-  x = x < -87.0f ? -87.0f : x;
-  const float shifted = std::fma(x, kLog2e, kRound);
-  const float n = shifted - kRound;  // round(x / ln 2), in [-126, 0]
-  const float r = std::fma(n, -kLn2Lo, std::fma(n, -kLn2Hi, x));  // x - n ln 2, |r| <= ln 2 / 2
-  float p = 1.9875691500e-4f;
-  p = std::fma(p, r, 1.3981999507e-3f);
-  p = std::fma(p, r, 8.3334519073e-3f);
-  p = std::fma(p, r, 4.1665795894e-2f);
-  p = std::fma(p, r, 1.6666665459e-1f);
-  p = std::fma(p, r, 5.0000001201e-1f);
-  p = std::fma(p, r * r, r) + 1.0f;
-  // 2^n from the integer that sits in the low mantissa bits of `shifted`.
-  const int32_t exponent = std::bit_cast<int32_t>(shifted) - std::bit_cast<int32_t>(kRound);
-  return p * std::bit_cast<float>((exponent + 127) << 23);
-}
-
-inline float elu(float x) {
-  const float e = exp_nonpositive(x > 0.0f ? 0.0f : x);  // for every lane: the loops stay vectorised
-  return x > 0.0f ? x : e - 1.0f;
-}
-
-inline float elu_slope(float y) { return (y > 0.0f ? 0.0f : y) + 1.0f; }
+using namespace icil::kernels;
 
 void check_shapes(const Tensor& z, const Tensor& bias) {
   TORCH_CHECK(z.scalar_type() == at::kFloat && bias.scalar_type() == at::kFloat,
@@ -110,22 +80,13 @@ std::tuple<Tensor, Tensor> elu_backward_from_output(const Tensor& grad_in, const
   const Tensor grad = grad_in.contiguous();
   Tensor dz = at::empty_like(y);
   const int64_t members = y.size(0), rows = y.size(1), width = y.size(2);
-  Tensor dbias = at::zeros({members, 1, width}, y.options());
-  const float* __restrict__ gp = grad.const_data_ptr<float>();
-  const float* __restrict__ yp = y.const_data_ptr<float>();
-  float* __restrict__ dp = dz.mutable_data_ptr<float>();
-  float* __restrict__ bp = dbias.mutable_data_ptr<float>();
-  for (int64_t m = 0; m < members; ++m) {
-    float* __restrict__ db = bp + m * width;
-    for (int64_t i = 0; i < rows; ++i) {
-      const int64_t row = (m * rows + i) * width;
-      for (int64_t h = 0; h < width; ++h) {
-        const float d = gp[row + h] * elu_slope(yp[row + h]);
-        dp[row + h] = d;
-        db[h] += d;
-      }
-    }
-  }
+  Tensor dbias = at::empty({members, 1, width}, y.options());
+  const float* gp = grad.const_data_ptr<float>();
+  const float* yp = y.const_data_ptr<float>();
+  float* dp = dz.mutable_data_ptr<float>();
+  float* bp = dbias.mutable_data_ptr<float>();
+  for (int64_t m = 0; m < members; ++m)
+    elu_dz_member(gp + m * rows * width, yp + m * rows * width, dp + m * rows * width, bp + m * width, rows, width);
   return {dz, dbias};
 }
 
@@ -153,124 +114,6 @@ class BiasELU : public torch::autograd::Function<BiasELU> {
 
 Tensor bias_elu(const Tensor& z, const Tensor& bias) { return BiasELU::apply(z, bias); }
 
-// ---- the dense ops' matrix loops ----
-
-constexpr int64_t kMaxChain = 128;  // longest contraction taken (MKL's single chain, as narrow_linear.cpp)
-constexpr int64_t kMinRows = 16;    // fewest rows taken
-
-#if defined(__AVX512F__)
-constexpr bool kHasDense = true;
-
-// c[r * cs + j] = sum over k (ascending, from zero) of a[r * as + k * ak] * b[k * bs + j], for r < R
-// and j < 16 * Q; the last vector of columns is masked by `last`.
-template <int R, int Q>
-__attribute__((always_inline)) inline void tile(const float* __restrict__ a, int64_t as, int64_t ak,
-                                                const float* __restrict__ b, int64_t bs, int64_t depth,
-                                                float* __restrict__ c, int64_t cs, __mmask16 last) {
-  __m512 acc[R][Q];
-  for (int r = 0; r < R; ++r)
-    for (int q = 0; q < Q; ++q) acc[r][q] = _mm512_setzero_ps();
-  for (int64_t k = 0; k < depth; ++k) {
-    const float* bk = b + k * bs;
-    __m512 bv[Q];
-    for (int q = 0; q < Q - 1; ++q) bv[q] = _mm512_loadu_ps(bk + 16 * q);
-    bv[Q - 1] = _mm512_maskz_loadu_ps(last, bk + 16 * (Q - 1));
-    for (int r = 0; r < R; ++r) {
-      const __m512 av = _mm512_set1_ps(a[r * as + k * ak]);
-      for (int q = 0; q < Q; ++q) acc[r][q] = _mm512_fmadd_ps(av, bv[q], acc[r][q]);
-    }
-  }
-  for (int r = 0; r < R; ++r) {
-    for (int q = 0; q < Q - 1; ++q) _mm512_storeu_ps(c + r * cs + 16 * q, acc[r][q]);
-    _mm512_mask_storeu_ps(c + r * cs + 16 * (Q - 1), last, acc[r][Q - 1]);
-  }
-}
-
-template <int Q>
-void tile_rows(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, int64_t depth, float* c,
-               int64_t cs, int64_t rows, __mmask16 last) {
-  constexpr int R = 6;  // 6 x 4 accumulators + 4 columns of b fit the 32 vector registers
-  int64_t r = 0;
-  for (; r + R <= rows; r += R) tile<R, Q>(a + r * as, as, ak, b, bs, depth, c + r * cs, cs, last);
-  const float* ar = a + r * as;
-  float* cr = c + r * cs;
-  switch (rows - r) {
-    case 1: tile<1, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 2: tile<2, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 3: tile<3, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 4: tile<4, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 5: tile<5, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    default: break;
-  }
-}
-
-// c [rows, cols] (row stride cs) = A [rows, depth] @ b [depth, cols] (row stride bs), where
-// A[r, k] = a[r * as + k * ak]: each element one ascending chain of fused multiply-adds from zero.
-void chain_matmul(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, float* c, int64_t cs,
-                  int64_t rows, int64_t depth, int64_t cols) {
-  for (int64_t j = 0; j < cols; j += 64) {
-    const int64_t width = std::min<int64_t>(64, cols - j);
-    const int q = int((width + 15) / 16);
-    const __mmask16 last = __mmask16((1u << (width - 16 * (q - 1))) - 1u);
-    switch (q) {
-      case 1: tile_rows<1>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-      case 2: tile_rows<2>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-      case 3: tile_rows<3>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-      default: tile_rows<4>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-    }
-  }
-}
-
-// dst [cols, rows] = src [rows, cols] transposed (both contiguous): 16 x 16 blocks in registers,
-// the edges element by element.
-void transpose(const float* __restrict__ src, int64_t rows, int64_t cols, float* __restrict__ dst) {
-  const int64_t rows16 = rows - rows % 16, cols16 = cols - cols % 16;
-  for (int64_t r0 = 0; r0 < rows16; r0 += 16)
-    for (int64_t c0 = 0; c0 < cols16; c0 += 16) {
-      __m512 r[16], t[16];
-      for (int i = 0; i < 16; ++i) r[i] = _mm512_loadu_ps(src + (r0 + i) * cols + c0);
-      for (int i = 0; i < 16; i += 2) {
-        t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
-        t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
-      }
-      for (int i = 0; i < 16; i += 4) {
-        r[i] = _mm512_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
-        r[i + 1] = _mm512_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
-        r[i + 2] = _mm512_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
-        r[i + 3] = _mm512_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
-      }
-      for (int h = 0; h < 2; ++h)
-        for (int i = 0; i < 4; ++i) {
-          t[8 * h + i] = _mm512_shuffle_f32x4(r[8 * h + i], r[8 * h + i + 4], 0x88);
-          t[8 * h + i + 4] = _mm512_shuffle_f32x4(r[8 * h + i], r[8 * h + i + 4], 0xdd);
-        }
-      for (int i = 0; i < 8; ++i) {
-        r[i] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0x88);
-        r[i + 8] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0xdd);
-      }
-      for (int i = 0; i < 16; ++i) _mm512_storeu_ps(dst + (c0 + i) * rows + r0, r[i]);
-    }
-  for (int64_t i = 0; i < rows; ++i)
-    for (int64_t j = (i < rows16 ? cols16 : 0); j < cols; ++j) dst[j * rows + i] = src[i * cols + j];
-}
-#else
-constexpr bool kHasDense = false;  // without AVX-512 the dense ops run torch's products
-
-void chain_matmul(const float*, int64_t, int64_t, const float*, int64_t, float*, int64_t, int64_t, int64_t,
-                  int64_t) {}
-void transpose(const float*, int64_t, int64_t, float*) {}
-#endif
-
-// Shapes that run torch's products: no AVX-512; a contraction (K forward, N and H backward) longer
-// than kMaxChain; and where torch's bmm does not reach MKL's sgemm or reaches its matrix-vector
-// routine or small-matrix kernels (which sum in other orders): matrices with N * K * H below 400
-// (torch's own loop), fewer than 16 rows (where MKL's input gradient differs) and a dimension of 1.
-bool dense_torch_path(const Tensor& x, const Tensor& w) {
-  const int64_t n = x.size(1), k = x.size(2), h = w.size(2);
-  return !kHasDense || k > kMaxChain || n > kMaxChain || h > kMaxChain || n * k * h < 400 || n < kMinRows ||
-         k == 1 || h == 1;
-}
-
 void check_dense_shapes(const Tensor& x, const Tensor& w, const Tensor& b, const char* op) {
   TORCH_CHECK(x.scalar_type() == at::kFloat && w.scalar_type() == at::kFloat && b.scalar_type() == at::kFloat,
               "icil::", op, ": float32 tensors expected");
@@ -293,30 +136,15 @@ Tensor affine_forward(const Tensor& x, const Tensor& w, const Tensor& b, Activat
   const float* bp = b.const_data_ptr<float>();
   float* yp = y.mutable_data_ptr<float>();
   at::parallel_for(0, members, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t m = begin; m < end; ++m) {
-      float* __restrict__ ym = yp + m * rows * width;
-      chain_matmul(xp + m * rows * depth, depth, 1, wp + m * depth * width, width, ym, width, rows, depth, width);
-      const float* __restrict__ bm = bp + m * width;
-      for (int64_t i = 0; i < rows; ++i)
-        for (int64_t h = 0; h < width; ++h) ym[i * width + h] = act(ym[i * width + h] + bm[h]);
-    }
+    for (int64_t m = begin; m < end; ++m)
+      affine_member(xp + m * rows * depth, wp + m * depth * width, bp + m * width, yp + m * rows * width, rows, depth,
+                    width, act);
   });
   return y;
 }
 
 Tensor dense_elu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
   return affine_forward(x, w, b, [](float v) { return elu(v); });
-}
-
-// One member's dw = x^T @ dz (chain over rows) and dx = dz @ w^T (chain over H), each where its
-// pointer is set; x [N, K], w [K, H], dz [N, H], wt a [H, K] scratch for w transposed.
-inline void member_grads(const float* xm, const float* wm, const float* dzm, float* dwm, float* dxm, float* wt,
-                         int64_t rows, int64_t depth, int64_t width) {
-  if (dwm) chain_matmul(xm, 1, depth, dzm, width, dwm, width, depth, rows, width);  // A = x^T, stride depth
-  if (dxm) {
-    transpose(wm, depth, width, wt);
-    chain_matmul(dzm, width, 1, wt, depth, dxm, depth, rows, width, depth);
-  }
 }
 
 // From the incoming gradient g [M, N, H], per member: dz = g * elu'(.), db = the sum of dz's rows
@@ -339,13 +167,7 @@ std::vector<Tensor> dense_elu_backward(const Tensor& g_in, const Tensor& x, cons
       const float* __restrict__ ym = yp + m * rows * width;
       float* __restrict__ dzm = dz.data();
       float* __restrict__ dbm = need_b ? db.mutable_data_ptr<float>() + m * width : sums.data();
-      for (int64_t h = 0; h < width; ++h) dbm[h] = 0.0f;
-      for (int64_t i = 0; i < rows; ++i)
-        for (int64_t h = 0; h < width; ++h) {
-          const float d = gm[i * width + h] * elu_slope(ym[i * width + h]);
-          dzm[i * width + h] = d;
-          dbm[h] += d;
-        }
+      elu_dz_member(gm, ym, dzm, dbm, rows, width);
       member_grads(xp + m * rows * depth, wp + m * depth * width, dzm,
                    need_w ? dw.mutable_data_ptr<float>() + m * depth * width : nullptr,
                    need_x ? dx.mutable_data_ptr<float>() + m * rows * depth : nullptr, wt.data(), rows, depth, width);
@@ -450,9 +272,6 @@ Tensor dense_linear(const Tensor& x, const Tensor& w, const Tensor& b) {
 }
 
 // ---- dense_relu: a hidden layer with ReLU, as baddbmm + torch.relu ----
-
-// torch's relu (clamp_min at 0): NaN and -0 pass through, as the vector max(0, v) does.
-inline float relu(float v) { return 0.0f > v ? 0.0f : v; }
 
 Tensor dense_relu_forward(const Tensor& x, const Tensor& w, const Tensor& b) {
   return affine_forward(x, w, b, [](float v) { return relu(v); });

@@ -13,6 +13,10 @@
 - ``narrow_linear(x, weight, bias)`` (``narrow_linear.cpp``) = ``baddbmm(bias, x, weight)`` for
   x [M, N, K], weight [M, K, O <= 4], bias [M, 1, O]: a network's last layer, whose narrow
   matrix products (forward and backward) MKL runs slowly; same bits as MKL.
+- ``mlp_elu`` / ``mlp_relu(x, w1, b1, w2, b2, w3, b3)`` (``dense_mlp.cpp``): a whole network of two
+  hidden layers, the composition of the layer operators above bit for bit, member by member, so that
+  a member's activations and gradients stay in cache from one layer to the next (forward and backward).
+  The per-member loops of all these operators are in ``member_kernels.h``.
 
 All float32. The build (torch's C++ extension loader, g++ and ninja) happens once per machine and
 source version, in torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
@@ -21,6 +25,7 @@ source version, in torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sys
@@ -28,7 +33,8 @@ from pathlib import Path
 
 import torch
 
-SOURCES = [Path(__file__).with_name(name) for name in ("dense_layers.cpp", "narrow_linear.cpp")]
+SOURCES = [Path(__file__).with_name(name) for name in ("dense_layers.cpp", "narrow_linear.cpp", "dense_mlp.cpp")]
+HEADERS = [Path(__file__).with_name("member_kernels.h")]
 EXTENSION = f"icil_fused_{torch.backends.cpu.get_cpu_capability().lower()}"
 """Named by the CPU's vector capability: a cache shared by machines of different CPUs keeps one
 -march=native build for each."""
@@ -36,6 +42,13 @@ CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=of
 """-ffp-contract=off keeps every multiply and add separately rounded (fused multiply-adds only where
 the source asks for one with std::fma, which rounds once on any CPU), so the vector width that
 -march=native picks does not change results."""
+
+
+def _headers_flag() -> str:
+    """A define naming the headers' content: torch's loader rebuilds when sources or flags change,
+    and does not read the headers the sources include."""
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in HEADERS)).hexdigest()[:16]
+    return f"-DICIL_HEADERS_{digest}"
 
 NARROW_MAX = 4
 """Widest output ``narrow_linear`` takes."""
@@ -51,7 +64,7 @@ def _ensure_ninja_on_path() -> None:
 
 def load() -> None:
     """Build (first time only) and load the operators ``torch.ops.icil.bias_elu``, ``dense_elu``,
-    ``dense_relu``, ``dense_linear`` and ``narrow_linear``."""
+    ``dense_relu``, ``dense_linear``, ``narrow_linear``, ``mlp_elu`` and ``mlp_relu``."""
     global _loaded
     if _loaded:
         return
@@ -59,7 +72,7 @@ def load() -> None:
 
     _ensure_ninja_on_path()
     try:
-        load_extension(name=EXTENSION, sources=[str(p) for p in SOURCES], extra_cflags=CFLAGS,
+        load_extension(name=EXTENSION, sources=[str(p) for p in SOURCES], extra_cflags=[*CFLAGS, _headers_flag()],
                        is_python_module=False, verbose=False)
     except (RuntimeError, OSError) as err:
         names = ", ".join(str(p) for p in SOURCES)
@@ -90,3 +103,17 @@ def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> 
     """x @ weight + bias: x [M, N, K], weight [M, K, O <= NARROW_MAX], bias [M, 1, O] -> [M, N, O] (float32)."""
     load()
     return torch.ops.icil.narrow_linear(x, weight, bias)
+
+
+NETWORK_ACTIVATIONS = ("elu", "relu")
+"""Hidden activations of the whole-network operators."""
+
+
+def network_op(activation: str):
+    """The whole-network operator ``torch.ops.icil.mlp_<activation>`` for two hidden layers, loaded, or
+    None for an activation without one: (x [M, N, K], w1 [M, K, H1], b1 [M, 1, H1], w2 [M, H1, H2],
+    b2 [M, 1, H2], w3 [M, H2, O], b3 [M, 1, O]) -> [M, N, O] (float32)."""
+    if activation not in NETWORK_ACTIVATIONS:
+        return None
+    load()
+    return getattr(torch.ops.icil, f"mlp_{activation}")
