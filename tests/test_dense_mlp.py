@@ -57,17 +57,20 @@ def test_same_bits_as_the_layer_operators(activation: str, shape: tuple[int, ...
 
 
 @pytest.mark.parametrize("activation", NETWORK_ACTIVATIONS)
-@pytest.mark.parametrize("out", [2, 16])
-@pytest.mark.parametrize("upstream_kind", ["expanded", "slice of a wider gradient"])
+@pytest.mark.parametrize("out", [1, 2, 3, 4, 7, 16])
+@pytest.mark.parametrize("upstream_kind", ["expanded", "slice of a wider gradient", "transposed"])
 def test_non_contiguous_upstream_gradient(activation: str, out: int, upstream_kind: str) -> None:
-    """The gradient of a sum arrives expanded; that of one half of a cat arrives as a slice."""
+    """The gradient of a sum arrives expanded, that of one half of a cat as a slice, that of a
+    transpose transposed."""
     tensors = network_inputs(6, 64, 18, 64, out)
     gen = torch.Generator().manual_seed(3)
     if upstream_kind == "expanded":
         upstream = torch.randn(6, 1, out, generator=gen).expand(6, 64, out)
+    elif upstream_kind == "transposed":
+        upstream = torch.randn(6, out, 64, generator=gen).transpose(1, 2)
     else:
         upstream = torch.randn(6, 64, 2 * out, generator=gen)[..., :out]
-    assert not upstream.is_contiguous()
+    assert not upstream.is_contiguous() or out == 1
     ours, theirs = both(activation, tensors)
     assert same(torch.autograd.grad(ours, tensors, upstream), torch.autograd.grad(theirs, tensors, upstream))
 

@@ -163,13 +163,25 @@ void hidden_backward_member(const float* x, const float* w, const float* y, cons
   member_grads(x, w, dz, dw, dx, wt, rows, depth, width);
 }
 
-// The seven gradients (undefined where not needed) from a contiguous upstream gradient g [M, N, O].
+// Whether g is a broadcast (a stride of 0, as the gradient of a sum arrives): on one, torch's
+// products may sum in another order than on its contiguous copy; on a slice (a cat's gradient)
+// they sum as on the copy (tests/test_dense_mlp.py compares).
+bool broadcast(const Tensor& g) {
+  for (int64_t d = 0; d < g.dim(); ++d)
+    if (g.stride(d) == 0 && g.size(d) > 1) return true;
+  return false;
+}
+
+// The seven gradients (undefined where not needed) from the upstream gradient g [M, N, O]. The
+// layer ops' backward calls torch's products on a g that is not contiguous: on a broadcast g the
+// last layer's backward here is those products too, and a slice is copied for the loops.
 template <Hidden H>
-variable_list network_backward(const variable_list& t, const Tensor& h1, const Tensor& h2, const Tensor& g,
+variable_list network_backward(const variable_list& t, const Tensor& h1, const Tensor& h2, const Tensor& g_in,
                                const std::array<bool, 7>& need) {
+  const bool torch_last = broadcast(g_in);
+  const Tensor g = torch_last ? g_in : g_in.contiguous();
   const Shapes s(t);
   variable_list grads(7);
-  const bool torch_last = !g.is_contiguous();
   for (int i = 0; i < 7; ++i)
     if (need[i] && (i == 0 || i % 2 == 1) && !(i == 5 && torch_last))
       grads[i] = at::empty_like(t[i]);  // x and weights; biases (and w3 from torch's product) below
@@ -191,9 +203,7 @@ variable_list network_backward(const variable_list& t, const Tensor& h1, const T
   for (int i = 0; i < 7; ++i) p[i] = t[i].const_data_ptr<float>();
   std::array<float*, 7> d{};
   for (int i = 0; i < 7; ++i) d[i] = grads[i].defined() ? grads[i].mutable_data_ptr<float>() : nullptr;
-  // An upstream gradient that is not contiguous (expanded, or a slice of a cat's gradient): the last
-  // layer's backward is baddbmm's formulas in torch's products, as narrow_linear's and dense_linear's.
-  Tensor dh2_all;
+  Tensor dh2_all;  // the last layer's input gradient from torch's product (broadcast g)
   if (torch_last) {
     if (need_dh2) dh2_all = g.bmm(t[5].transpose(1, 2));
     if (need[5]) grads[5] = h2.transpose(1, 2).bmm(g);
@@ -229,7 +239,7 @@ variable_list network_backward(const variable_list& t, const Tensor& h1, const T
     }
   });
   const auto bias_sum = [](const Tensor& dz, const Tensor& bias) { return at::sum_to(dz, bias.sizes()); };
-  if (need[6]) grads[6] = bias_sum(g, t[6]);  // as narrow_linear's and dense_linear's backward
+  if (need[6]) grads[6] = bias_sum(g_in, t[6]);  // as narrow_linear's and dense_linear's backward (on g as it came)
   if (!kLoopBias) {
     if (need[4]) grads[4] = bias_sum(dz2_all, t[4]);
     if (need[2]) grads[2] = bias_sum(dz1_all, t[2]);
