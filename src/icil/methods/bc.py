@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from icil.config import IRMConfig, TrainConfig
 from icil.methods.base import Batch, RiskMethod, TaskSpec
+from icil.nn import fused
 from icil.nn.batched import BatchedMLP
 
 
@@ -35,7 +36,9 @@ class BC(RiskMethod):
     def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
         m, e, b, d = batch.obs.shape
         logits = self.policy(batch.obs.reshape(m, e * b, d)).reshape(m, e, b, -1)
-        if logit_scale is not None:
-            logits = logits * logit_scale
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch.actions.reshape(-1), reduction="none")
+        flat, actions = logits.reshape(-1, logits.shape[-1]), batch.actions.reshape(-1)
+        if logit_scale is None:
+            ce = fused.cross_entropy(flat, actions)
+        else:  # IRMv1 differentiates the risk twice: torch's op (see fused.cross_entropy)
+            ce = F.cross_entropy((logits * logit_scale).reshape(flat.shape), actions, reduction="none")
         return ce.reshape(m, e, b).mean(-1)

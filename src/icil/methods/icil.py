@@ -24,6 +24,7 @@ from torch import nn
 
 from icil.config import TrainConfig, bounded
 from icil.methods.base import Batch, Method, TaskSpec, adam, straight_through_gumbel
+from icil.nn import fused
 from icil.nn.batched import BatchedMLP
 
 ROUTES: dict[str, tuple[str, ...]] = {
@@ -139,7 +140,7 @@ class ICIL(Method):
         dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).sum(-1).mean(1)
         mi = self._mi(s, eta, self._permutation(e * b))
         logits = self.policy(s)
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
+        ce = fused.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1))
         with torch.set_grad_enabled(not cfg.released_code):
             sampled = straight_through_gumbel(logits, self.gumbel_noise(tuple(logits.shape[1:])), cfg.gumbel_temperature)
             energy = self.energy_model(self._next_obs(s, eta, sampled)).mean(1)

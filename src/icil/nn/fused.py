@@ -17,6 +17,9 @@
   hidden layers, the composition of the layer operators above bit for bit, member by member, so that
   a member's activations and gradients stay in cache from one layer to the next (forward and backward).
   The per-member loops of all these operators are in ``member_kernels.h``.
+- ``cross_entropy_rows(logits, target)`` (``cross_entropy.cpp``) = ``F.cross_entropy(logits, target,
+  reduction="none")`` bit for bit for fewer than 16 classes, with the rows in the lanes of a vector
+  (torch's kernels use 2 of 16 lanes on two classes), forward and backward one pass each.
 
 All float32. The build (torch's C++ extension loader, g++ and ninja) happens once per machine and
 source version, in torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
@@ -32,8 +35,9 @@ import sys
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
-SOURCES = [Path(__file__).with_name(name) for name in ("dense_layers.cpp", "narrow_linear.cpp", "dense_mlp.cpp")]
+SOURCES = [Path(__file__).with_name(name) for name in ("dense_layers.cpp", "narrow_linear.cpp", "dense_mlp.cpp", "cross_entropy.cpp")]
 HEADERS = [Path(__file__).with_name("member_kernels.h")]
 EXTENSION = f"icil_fused_{torch.backends.cpu.get_cpu_capability().lower()}"
 """Named by the CPU's vector capability: a cache shared by machines of different CPUs keeps one
@@ -52,6 +56,10 @@ def _headers_flag() -> str:
 
 NARROW_MAX = 4
 """Widest output ``narrow_linear`` takes."""
+
+TORCH_KERNELS_AVX512 = torch.backends.cpu.get_cpu_capability() == "AVX512"
+"""Whether torch runs its AVX-512 kernels, whose exp and log (SLEEF's 16-lane ones) ``cross_entropy_rows``
+calls; with others, ``cross_entropy`` is torch's."""
 
 _loaded = False
 
@@ -117,3 +125,15 @@ def network_op(activation: str):
         return None
     load()
     return getattr(torch.ops.icil, f"mlp_{activation}")
+
+
+def cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-row cross entropy ``F.cross_entropy(logits, target, reduction="none")``: logits [R, C] (float32),
+    target int64 [R] -> [R], with torch's results bit for bit (``cross_entropy_rows``; torch's op on CPUs
+    whose torch kernels are not AVX-512). First derivatives are torch's bits too; a graph that
+    differentiates through it twice (IRMv1's penalty) calls ``F.cross_entropy``, since the two
+    gradients would be summed in another order than torch sums them."""
+    if not TORCH_KERNELS_AVX512:
+        return F.cross_entropy(logits, target, reduction="none")
+    load()
+    return torch.ops.icil.cross_entropy_rows(logits, target)
