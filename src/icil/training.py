@@ -24,7 +24,7 @@ from icil.data import demos as demo_io
 from icil.ebm import load_energy
 from icil.methods.base import Batch, Method, TaskSpec
 from icil.methods.registry import build_method
-from icil.nn.allocator import keep_freed_memory
+from icil.nn.allocator import huge_pages_for_workers, keep_freed_memory
 from icil.nn.groups import member_groups
 from icil.seeding import derive_seed
 
@@ -275,7 +275,7 @@ def train_parallel(job: TrainJob, workers: int) -> TrainResult:
     if len(groups) == 1:
         return train_members(job)
     jobs = [TrainJob(**{**job.__dict__, "members": g}) for g in groups]
-    with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
+    with huge_pages_for_workers(), ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
         parts = list(pool.map(train_members, jobs, range(len(jobs))))
     return merge_results(parts)
 
