@@ -57,7 +57,7 @@ inline void load_rows(const float* x, int64_t r0, int64_t n, int64_t classes, __
 }
 
 // out [R, C] = log_softmax(x) and loss [R] = -out[target] (0 at ignore_index).
-void forward_rows(const float* x, const int64_t* target, float* out, float* loss, int64_t rows, int64_t classes) {
+void log_softmax_rows(const float* x, const int64_t* target, float* out, float* loss, int64_t rows, int64_t classes) {
   __m512 columns[kLanes];
   for (int64_t r0 = 0; r0 < rows; r0 += kLanes) {
     const int64_t n = std::min(kLanes, rows - r0);
@@ -80,7 +80,7 @@ void forward_rows(const float* x, const int64_t* target, float* out, float* loss
 }
 
 // dx [R, C] from g [R] and out = log_softmax(x) [R, C].
-void backward_rows(const float* out, const int64_t* target, const float* g, float* dx, int64_t rows,
+void cross_entropy_grad_rows(const float* out, const int64_t* target, const float* g, float* dx, int64_t rows,
                    int64_t classes) {
   __m512 columns[kLanes];
   for (int64_t r0 = 0; r0 < rows; r0 += kLanes) {
@@ -113,8 +113,8 @@ void backward_rows(const float* out, const int64_t* target, const float* g, floa
 #else
 constexpr bool kHasRows = false;  // without AVX-512: torch's ops
 
-void forward_rows(const float*, const int64_t*, float*, float*, int64_t, int64_t) {}
-void backward_rows(const float*, const int64_t*, const float*, float*, int64_t, int64_t) {}
+void log_softmax_rows(const float*, const int64_t*, float*, float*, int64_t, int64_t) {}
+void cross_entropy_grad_rows(const float*, const int64_t*, const float*, float*, int64_t, int64_t) {}
 #endif
 
 void check_targets(const Tensor& target, int64_t classes) {
@@ -131,7 +131,7 @@ class CrossEntropyRows : public torch::autograd::Function<CrossEntropyRows> {
     check_targets(target, logits.size(1));
     Tensor out = at::empty_like(logits);
     Tensor loss = at::empty({logits.size(0)}, logits.options());
-    forward_rows(logits.const_data_ptr<float>(), target.const_data_ptr<int64_t>(), out.mutable_data_ptr<float>(),
+    log_softmax_rows(logits.const_data_ptr<float>(), target.const_data_ptr<int64_t>(), out.mutable_data_ptr<float>(),
                  loss.mutable_data_ptr<float>(), logits.size(0), logits.size(1));
     ctx->save_for_backward({logits_in, target});
     ctx->saved_data["log_softmax"] = out;
@@ -151,7 +151,7 @@ class CrossEntropyRows : public torch::autograd::Function<CrossEntropyRows> {
     const Tensor out = ctx->saved_data["log_softmax"].toTensor();
     const Tensor g = grads[0].contiguous();
     Tensor dx = at::empty_like(out);
-    backward_rows(out.const_data_ptr<float>(), target.const_data_ptr<int64_t>(), g.const_data_ptr<float>(),
+    cross_entropy_grad_rows(out.const_data_ptr<float>(), target.const_data_ptr<int64_t>(), g.const_data_ptr<float>(),
                   dx.mutable_data_ptr<float>(), out.size(0), out.size(1));
     return {dx, Tensor()};
   }

@@ -35,21 +35,30 @@ using torch::autograd::variable_list;
 
 enum class Hidden { kElu, kRelu };
 
-const char* hidden_op_name(Hidden hidden) { return hidden == Hidden::kElu ? "icil::dense_elu" : "icil::dense_relu"; }
+using LayerOp = c10::TypedOperatorHandle<Tensor(const Tensor&, const Tensor&, const Tensor&)>;
 
-Tensor call_layer(const char* name, const Tensor& x, const Tensor& w, const Tensor& b) {
-  return c10::Dispatcher::singleton()
-      .findSchemaOrThrow(name, "")
-      .typed<Tensor(const Tensor&, const Tensor&, const Tensor&)>()
-      .call(x, w, b);
+// The layer operators, looked up once (the composition runs every step where a layer would call
+// torch, e.g. a single member's network).
+struct LayerOps {
+  LayerOp elu, relu, narrow, linear;
+};
+
+const LayerOps& layer_ops() {
+  const auto find = [](const char* name) {
+    return c10::Dispatcher::singleton().findSchemaOrThrow(name, "").typed<Tensor(const Tensor&, const Tensor&, const Tensor&)>();
+  };
+  static const LayerOps ops{find("icil::dense_elu"), find("icil::dense_relu"), find("icil::narrow_linear"),
+                            find("icil::dense_linear")};
+  return ops;
 }
 
 // The network as the layer ops compute it, one layer over all members at a time.
 Tensor composed(Hidden hidden, const variable_list& t) {
-  const char* op = hidden_op_name(hidden);
-  const Tensor h1 = call_layer(op, t[0], t[1], t[2]);
-  const Tensor h2 = call_layer(op, h1, t[3], t[4]);
-  return call_layer(t[5].size(2) <= kMaxOut ? "icil::narrow_linear" : "icil::dense_linear", h2, t[5], t[6]);
+  const LayerOps& ops = layer_ops();
+  const LayerOp& op = hidden == Hidden::kElu ? ops.elu : ops.relu;
+  const Tensor h1 = op.call(t[0], t[1], t[2]);
+  const Tensor h2 = op.call(h1, t[3], t[4]);
+  return (t[5].size(2) <= kMaxOut ? ops.narrow : ops.linear).call(h2, t[5], t[6]);
 }
 
 void check_network_shapes(const variable_list& t, const char* op) {

@@ -54,6 +54,7 @@ def _headers_flag() -> str:
     digest = hashlib.sha256(b"".join(p.read_bytes() for p in HEADERS)).hexdigest()[:16]
     return f"-DICIL_HEADERS_{digest}"
 
+
 NARROW_MAX = 4
 """Widest output ``narrow_linear`` takes."""
 
@@ -72,7 +73,8 @@ def _ensure_ninja_on_path() -> None:
 
 def load() -> None:
     """Build (first time only) and load the operators ``torch.ops.icil.bias_elu``, ``dense_elu``,
-    ``dense_relu``, ``dense_linear``, ``narrow_linear``, ``mlp_elu`` and ``mlp_relu``."""
+    ``dense_relu``, ``dense_linear``, ``narrow_linear``, ``mlp_elu``, ``mlp_relu`` and
+    ``cross_entropy_rows``."""
     global _loaded
     if _loaded:
         return
