@@ -1,12 +1,16 @@
 """Time member-batched training against training the same members one at a time.
 
-Usage: python benchmarks/train_throughput.py [--iterations 2000] [--sequential-sample 10] [--methods bc bc_irm]
+Usage: python benchmarks/train_throughput.py [--iterations 2000] [--sequential-sample 10] [--rounds 3]
+       [--methods bc bc_irm]
 
 For each method, the paper's CartPole grid slice of 50 members (n_traj in {1, 5, 10, 15, 20} x 10
 repetitions, the train stage's seeds) trains on a scripted-controller demonstration file:
 (a) batched: all members in one ``train_members`` call, in this process;
-(b) sequential: one ``train_members`` call per member. By default only the first
-    ``--sequential-sample`` members are timed and the total is extrapolated linearly to all members.
+(b) sequential: one ``train_members`` call per member. By default ``--sequential-sample`` members,
+    spread evenly over the grid (two of each n_traj for 10), are timed and the total is extrapolated
+    linearly to all members; 50 times every member.
+Each of ``--rounds`` rounds runs (a) and then (b) back to back, and the ratio printed for a method is
+the median of the rounds' ratios (the machine's speed drifts by several percent within minutes).
 
 Only the training loop is timed. Every ``train_members`` call also loads the demonstration file,
 builds the members' data and the method; that setup is measured by an identical call with
@@ -48,6 +52,9 @@ POOL_STRIDE = max(N_TRAJ)
 EPISODES_PER_ENV = REPETITIONS * POOL_STRIDE  # disjoint repetitions, as the demos/train stages use
 MAX_STEPS = 200
 DEFAULT_SAMPLE = 10
+DEFAULT_ROUNDS = 3
+"""The machine's speed drifts by several percent within minutes: each round times both sides back to
+back, and the median of the rounds' ratios is reported."""
 RELEASED_ICIL_MEMBER_ITERATIONS_PER_S = 159.0
 """The released implementation: 6.3 s per 1000 iterations of one member (2-core CPU, 1 thread)."""
 
@@ -96,57 +103,65 @@ def _adam_traffic(job: TrainJob, members: int) -> str:
             f"{members} members ({ADAM_BYTES_PER_PARAMETER} bytes per parameter)")
 
 
+def _spread(n: int, sample: int) -> list[int]:
+    """Indices of ``sample`` of ``n`` members spread evenly over the grid's order (n_traj-major), so
+    that every n_traj is timed (its data size changes a one-member run's cache behaviour)."""
+    return [i * n // sample for i in range(sample)]
+
+
+def _round(job: TrainJob, iterations: int, timed: list[int]) -> tuple[float, float, list[float], float, float]:
+    """One round: the batched call, then the ``timed`` members one by one, back to back.
+
+    Returns (batched loop s, batched setup s, sequential loop s per timed member, mean sequential
+    setup s, max |loss_sequential - loss_batched|)."""
+    batched, setup, batched_loss = _loop_seconds(job, iterations)
+    loops, setups, max_diff = [], [], 0.0
+    for i in timed:
+        loop, one_setup, loss = _loop_seconds(dataclasses.replace(job, members=[job.members[i]]), iterations)
+        loops.append(loop)
+        setups.append(one_setup)
+        max_diff = max(max_diff, float(np.abs(loss[:, 0] - batched_loss[:, i]).max()))
+    return batched, setup, loops, float(np.mean(setups)), max_diff
+
+
 def _bench(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member],
-           iterations: int, sample: int) -> float:
-    """Print one method's timings; returns sequential / batched seconds."""
+           iterations: int, sample: int, rounds: int) -> float:
+    """Print one method's timings; returns the median over rounds of sequential / batched seconds."""
     job = _job(method, demos_path, energy_path, task, members, iterations)
-    train = job.train
     n = len(members)
     # Warm-up (lazy torch initialisation, allocator, file cache); not timed.
-    train_members(dataclasses.replace(job, train=dataclasses.replace(train, iterations=5)))
-
-    batched, batched_setup, batched_loss = _loop_seconds(job, iterations)
-
-    timed = members[:sample]
-    seq_loops, seq_setups, max_diff = [], [], 0.0
-    for i, m in enumerate(timed):
-        loop, setup, loss = _loop_seconds(dataclasses.replace(job, members=[m]), iterations)
-        seq_loops.append(loop)
-        seq_setups.append(setup)
-        max_diff = max(max_diff, float(np.abs(loss[:, 0] - batched_loss[:, i]).max()))
-    measured = float(np.sum(seq_loops))
-    sequential = measured * n / len(timed)
+    train_members(dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=5)))
+    timed = _spread(n, sample)
     extrapolated = len(timed) < n
-
-    batched_rate = n * iterations / batched
-    seq_rate = n * iterations / sequential
-    speedup = sequential / batched
     print(f"[{method}] {n} members x {iterations} iterations (setup excluded: file load + data + model build "
-          f"+ 1 iteration, measured by an iterations=1 call and subtracted)")
-    print(f"[{method}] batched:    {batched:8.2f} s  ({batched_rate:10.0f} member-iterations/s); "
-          f"setup of the call {batched_setup:.3f} s, excluded")
-    if extrapolated:
-        print(f"[{method}] sequential: {sequential:8.2f} s  ({seq_rate:10.0f} member-iterations/s) "
-              f"EXTRAPOLATED linearly to {n} members from the first {len(timed)} timed one by one "
-              f"({measured:.2f} s measured, {measured / len(timed):.3f} s/member, "
-              f"min {min(seq_loops):.3f} max {max(seq_loops):.3f})")
-    else:
-        print(f"[{method}] sequential: {sequential:8.2f} s  ({seq_rate:10.0f} member-iterations/s) "
-              f"MEASURED: all {n} members timed one by one "
-              f"({sequential / n:.3f} s/member, min {min(seq_loops):.3f} max {max(seq_loops):.3f})")
-    by_n = {k: np.mean([t for t, m in zip(seq_loops, timed) if m.n_traj == k]) for k in sorted({m.n_traj for m in timed})}
-    print(f"[{method}] sequential s/member by n_traj (timed members): "
-          + ", ".join(f"n_traj={k}: {v:.3f}" for k, v in by_n.items()))
-    if not extrapolated and n > DEFAULT_SAMPLE:
-        first = float(np.sum(seq_loops[:DEFAULT_SAMPLE])) * n / DEFAULT_SAMPLE
-        print(f"[{method}] extrapolation check: the first {DEFAULT_SAMPLE} members alone would give "
-              f"{first:.2f} s ({first / sequential - 1:+.1%} vs measured), speedup {first / batched:.2f}")
-    print(f"[{method}] sequential setup per call {np.mean(seq_setups):.3f} s (excluded; "
-          f"{np.mean(seq_setups) * n:.2f} s for {n} calls)")
+          f"+ 1 iteration, measured by an iterations=1 call and subtracted); {rounds} round(s), each the batched "
+          f"call then {len(timed)} members one by one, back to back")
+    ratios, per_member, max_diff = [], {i: [] for i in timed}, 0.0
+    for r in range(rounds):
+        batched, setup, loops, seq_setup, diff = _round(job, iterations, timed)
+        max_diff = max(max_diff, diff)
+        for i, loop in zip(timed, loops):
+            per_member[i].append(loop)
+        measured = float(np.sum(loops))
+        sequential = measured * n / len(timed)
+        ratios.append(sequential / batched)
+        how = (f"EXTRAPOLATED linearly to {n} members from {len(timed)} timed one by one (spread over the grid)"
+               if extrapolated else f"MEASURED: all {n} members timed one by one")
+        print(f"[{method}] round {r + 1}: batched {batched:6.2f} s ({n * iterations / batched:7.0f} member-iterations/s, "
+              f"setup {setup:.3f} s excluded); sequential {sequential:6.2f} s {how} ({measured / len(timed):.3f} s/member, "
+              f"min {min(loops):.3f} max {max(loops):.3f}; setup {seq_setup:.3f} s per call excluded); "
+              f"ratio {ratios[-1]:.2f}")
+    by_n: dict[int, list[float]] = {}
+    for i, loops in per_member.items():
+        by_n.setdefault(members[i].n_traj, []).extend(loops)
+    print(f"[{method}] sequential s/member by n_traj (timed members, all rounds): "
+          + ", ".join(f"n_traj={k}: {np.mean(v):.3f}" for k, v in sorted(by_n.items())))
     print(_adam_traffic(job, n))
     print(f"[{method}] same results check: max |loss_sequential - loss_batched| over {len(timed)} members "
           f"= {max_diff:.2e}")
-    print(f"speedup_vs_sequential[{method}]: {speedup:.2f}")
+    speedup = float(np.median(ratios))
+    print(f"speedup_vs_sequential[{method}]: {speedup:.2f} (median of {rounds} round(s): "
+          + ", ".join(f"{x:.2f}" for x in ratios) + ")")
     return speedup
 
 
@@ -211,8 +226,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=2000, help="training iterations per member (>= 2)")
     parser.add_argument("--sequential-sample", type=int, default=DEFAULT_SAMPLE,
-                        help="members timed one by one; the sequential total is extrapolated from them "
-                             "(50 times every member)")
+                        help="members timed one by one, spread evenly over the grid; the sequential total is "
+                             "extrapolated from them (50 times every member)")
+    parser.add_argument("--rounds", type=int, default=DEFAULT_ROUNDS,
+                        help="rounds of (batched call, members one by one); the ratio printed is their median")
     parser.add_argument("--methods", nargs="+", default=registered_methods(), choices=registered_methods())
     parser.add_argument("--icil-iterations", type=int, default=1000, help="iterations of the whole-machine ICIL run")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes of the ICIL run")
@@ -222,6 +239,8 @@ def main() -> None:
     n_members = len(N_TRAJ) * REPETITIONS
     if not 1 <= args.sequential_sample <= n_members:
         parser.error(f"--sequential-sample must be in 1..{n_members}")
+    if args.rounds < 1:
+        parser.error("--rounds must be >= 1")
 
     print(f"machine: python {platform.python_version()}, torch {torch.__version__}, "
           f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()} "
@@ -240,7 +259,8 @@ def main() -> None:
         save_energy(energy_path, ENV, members, EBMConfig(), demos.obs_dim, energy.state_dict())
         if "icil" in args.methods:
             _bench_icil(demos_path, energy_path, task, members, args.icil_iterations, args.workers)
-        speedups = {m: _bench(m, demos_path, energy_path, task, members, args.iterations, args.sequential_sample)
+        speedups = {m: _bench(m, demos_path, energy_path, task, members, args.iterations, args.sequential_sample,
+                              args.rounds)
                     for m in args.methods}
     if "bc" in speedups:
         print(f"speedup_vs_sequential: {speedups['bc']:.2f}")

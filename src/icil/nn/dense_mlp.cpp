@@ -127,6 +127,31 @@ void last_backward_member(const float* h2, const float* w, const float* g, float
   }
 }
 
+// The same for an ELU network, whose dh2 goes straight on through elu'(h2): dw [H2, O] where set,
+// and where dz2 is set, dz2 [N, H2] = dh2 * elu'(h2) and db2 [H2] its rows' sum (elu_dz_member's).
+void last_backward_elu_member(const float* h2, const float* w, const float* g, float* dw, float* dz2, float* db2,
+                              float* wt, int64_t rows, int64_t width, int64_t o) {
+  if (o > kMaxOut) {
+    if (dw) chain_matmul(h2, 1, width, g, o, dw, o, width, rows, o);  // member_grads' dw
+    if (dz2) elu_input_grad_member(g, w, h2, dz2, db2, wt, rows, width, o);
+    return;
+  }
+  auto narrow = [&](auto out) {
+    constexpr int O = decltype(out)::value;
+    if (dw) weight_grad<O>(h2, g, dw, rows, width);
+    if (dz2) {
+      transpose_narrow<O>(w, wt, width);
+      input_grad_elu<O>(g, wt, h2, dz2, db2, rows, width);
+    }
+  };
+  switch (o) {
+    case 1: narrow(std::integral_constant<int, 1>{}); break;
+    case 2: narrow(std::integral_constant<int, 2>{}); break;
+    case 3: narrow(std::integral_constant<int, 3>{}); break;
+    default: narrow(std::integral_constant<int, 4>{}); break;
+  }
+}
+
 struct Shapes {
   int64_t members, rows, k, h1, h2, out;
   explicit Shapes(const variable_list& t)
@@ -231,20 +256,37 @@ variable_list network_backward(const variable_list& t, const Tensor& h1, const T
       const float* h1m = h1p + m * s.rows * s.h1;
       const float* h2m = h2p + m * s.rows * s.h2;
       auto at_member = [m](float* base, int64_t size) { return base ? base + m * size : nullptr; };
-      if (!torch_last)
-        last_backward_member(h2m, p[5] + m * s.h2 * s.out, gp + m * s.rows * s.out, at_member(d[5], s.h2 * s.out),
-                             need_dh2 ? dh2.data() : nullptr, wt.data(), s.rows, s.h2, s.out);
-      if (!need_dh2) continue;
-      const float* dh2m = torch_last ? dh2p + m * s.rows * s.h2 : dh2.data();
+      const float* w1m = p[1] + m * s.k * s.h1;
+      const float* w2m = p[3] + m * s.h1 * s.h2;
+      const float* w3m = p[5] + m * s.h2 * s.out;
       float* dz2m = dz2p ? dz2p + m * s.rows * s.h2 : dz2.data();
       float* db2m = kLoopBias && d[4] ? d[4] + m * s.h2 : sums.data();
-      hidden_backward_member<H>(h1m, p[3] + m * s.h1 * s.h2, h2m, dh2m, dz2m, db2m, at_member(d[3], s.h1 * s.h2),
-                                need_dh1 ? dh1.data() : nullptr, wt.data(), s.rows, s.h1, s.h2);
-      if (!need_dh1) continue;
       float* dz1m = dz1p ? dz1p + m * s.rows * s.h1 : dz1.data();
       float* db1m = kLoopBias && d[2] ? d[2] + m * s.h1 : sums.data();
-      hidden_backward_member<H>(xm, p[1] + m * s.k * s.h1, h1m, dh1.data(), dz1m, db1m, at_member(d[1], s.k * s.h1),
-                                at_member(d[0], s.rows * s.k), wt.data(), s.rows, s.k, s.h1);
+      if constexpr (H == Hidden::kElu) {
+        // Each layer's input gradient goes through the ELU below it as the loops produce it.
+        if (!torch_last)
+          last_backward_elu_member(h2m, w3m, gp + m * s.rows * s.out, at_member(d[5], s.h2 * s.out),
+                                   need_dh2 ? dz2m : nullptr, db2m, wt.data(), s.rows, s.h2, s.out);
+        if (!need_dh2) continue;
+        if (torch_last) elu_dz_member(dh2p + m * s.rows * s.h2, h2m, dz2m, db2m, s.rows, s.h2);
+        member_grads(h1m, w2m, dz2m, at_member(d[3], s.h1 * s.h2), nullptr, wt.data(), s.rows, s.h1, s.h2);
+        if (!need_dh1) continue;
+        elu_input_grad_member(dz2m, w2m, h1m, dz1m, db1m, wt.data(), s.rows, s.h1, s.h2);
+        member_grads(xm, w1m, dz1m, at_member(d[1], s.k * s.h1), at_member(d[0], s.rows * s.k), wt.data(), s.rows,
+                     s.k, s.h1);
+      } else {
+        if (!torch_last)
+          last_backward_member(h2m, w3m, gp + m * s.rows * s.out, at_member(d[5], s.h2 * s.out),
+                               need_dh2 ? dh2.data() : nullptr, wt.data(), s.rows, s.h2, s.out);
+        if (!need_dh2) continue;
+        const float* dh2m = torch_last ? dh2p + m * s.rows * s.h2 : dh2.data();
+        hidden_backward_member<H>(h1m, w2m, h2m, dh2m, dz2m, db2m, at_member(d[3], s.h1 * s.h2),
+                                  need_dh1 ? dh1.data() : nullptr, wt.data(), s.rows, s.h1, s.h2);
+        if (!need_dh1) continue;
+        hidden_backward_member<H>(xm, w1m, h1m, dh1.data(), dz1m, db1m, at_member(d[1], s.k * s.h1),
+                                  at_member(d[0], s.rows * s.k), wt.data(), s.rows, s.k, s.h1);
+      }
     }
   });
   const auto bias_sum = [](const Tensor& dz, const Tensor& bias) { return at::sum_to(dz, bias.sizes()); };

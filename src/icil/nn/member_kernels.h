@@ -62,64 +62,133 @@ constexpr int64_t kMinRows = 16;    // fewest rows taken
 #if defined(__AVX512F__)
 constexpr bool kHasDense = true;
 
-// c[r * cs + j] = sum over k (ascending, from zero) of a[r * as + k * ak] * b[k * bs + j], for r < R
-// and j < 16 * Q; the last vector of columns is masked by `last`.
-template <int R, int Q>
+// Where a tile's sums go, one column vector q at a time: column(q, mask) gives a sink whose
+// put(r, v) takes row r's sums v and whose done() ends the column. StoreOut stores them at c (row
+// stride cs); EluGradOut takes them as the gradient g of an ELU layer's output y (same layout) and
+// stores dz = g * elu'(y), adding dz's rows into db in ascending row order (elu_dz_member's
+// arithmetic) while the tile is in registers. rows(r) and cols(j) give the policy for the block
+// that starts r rows / j columns further on.
+struct StoreOut {
+  float* c;
+  int64_t cs;
+  StoreOut rows(int64_t r) const { return {c + r * cs, cs}; }
+  StoreOut cols(int64_t j) const { return {c + j, cs}; }
+  struct Column {
+    float* c;
+    int64_t cs;
+    __mmask16 mask;
+    __attribute__((always_inline)) void put(int r, __m512 v) const { _mm512_mask_storeu_ps(c + r * cs, mask, v); }
+    __attribute__((always_inline)) void done() const {}
+  };
+  __attribute__((always_inline)) Column column(int q, __mmask16 mask) const { return {c + 16 * q, cs, mask}; }
+};
+
+struct EluGradOut {
+  float* dz;
+  const float* y;
+  float* db;
+  int64_t cs;
+  EluGradOut rows(int64_t r) const { return {dz + r * cs, y + r * cs, db, cs}; }
+  EluGradOut cols(int64_t j) const { return {dz + j, y + j, db + j, cs}; }
+  struct Column {
+    float* dz;
+    const float* y;
+    float* db;
+    int64_t cs;
+    __mmask16 mask;
+    __m512 sum;
+    __attribute__((always_inline)) void put(int r, __m512 g) {
+      const __m512 yv = _mm512_maskz_loadu_ps(mask, y + r * cs);
+      // elu_slope(y) = (y > 0 ? 0 : y) + 1
+      const __mmask16 positive = _mm512_cmp_ps_mask(yv, _mm512_setzero_ps(), _CMP_GT_OQ);
+      const __m512 slope = _mm512_add_ps(_mm512_mask_mov_ps(yv, positive, _mm512_setzero_ps()), _mm512_set1_ps(1.0f));
+      const __m512 d = _mm512_mul_ps(g, slope);
+      _mm512_mask_storeu_ps(dz + r * cs, mask, d);
+      sum = _mm512_add_ps(sum, d);
+    }
+    __attribute__((always_inline)) void done() const { _mm512_mask_storeu_ps(db, mask, sum); }
+  };
+  __attribute__((always_inline)) Column column(int q, __mmask16 mask) const {
+    return {dz + 16 * q, y + 16 * q, db + 16 * q, cs, mask, _mm512_maskz_loadu_ps(mask, db + 16 * q)};
+  }
+};
+
+// out gets, for r < R and j < 16 * Q, the sum over k (ascending, from zero) of a[r * as + k * ak] *
+// b[k * bs + j]; the last vector of columns is masked by `last`.
+// GCC keeps a tile's accumulators in registers only when every loop over them is unrolled (else
+// it stores them to the stack on each step of the depth loop): hence the pragmas.
+template <int R, int Q, typename Out>
 __attribute__((always_inline)) inline void tile(const float* __restrict__ a, int64_t as, int64_t ak,
                                                 const float* __restrict__ b, int64_t bs, int64_t depth,
-                                                float* __restrict__ c, int64_t cs, __mmask16 last) {
+                                                const Out& out, __mmask16 last) {
   __m512 acc[R][Q];
+#pragma GCC unroll 8
   for (int r = 0; r < R; ++r)
+#pragma GCC unroll 8
     for (int q = 0; q < Q; ++q) acc[r][q] = _mm512_setzero_ps();
   for (int64_t k = 0; k < depth; ++k) {
     const float* bk = b + k * bs;
     __m512 bv[Q];
+#pragma GCC unroll 8
     for (int q = 0; q < Q - 1; ++q) bv[q] = _mm512_loadu_ps(bk + 16 * q);
     bv[Q - 1] = _mm512_maskz_loadu_ps(last, bk + 16 * (Q - 1));
+#pragma GCC unroll 8
     for (int r = 0; r < R; ++r) {
       const __m512 av = _mm512_set1_ps(a[r * as + k * ak]);
+#pragma GCC unroll 8
       for (int q = 0; q < Q; ++q) acc[r][q] = _mm512_fmadd_ps(av, bv[q], acc[r][q]);
     }
   }
-  for (int r = 0; r < R; ++r) {
-    for (int q = 0; q < Q - 1; ++q) _mm512_storeu_ps(c + r * cs + 16 * q, acc[r][q]);
-    _mm512_mask_storeu_ps(c + r * cs + 16 * (Q - 1), last, acc[r][Q - 1]);
+#pragma GCC unroll 8
+  for (int q = 0; q < Q; ++q) {
+    auto column = out.column(q, q == Q - 1 ? last : __mmask16(0xffff));
+#pragma GCC unroll 8
+    for (int r = 0; r < R; ++r) column.put(r, acc[r][q]);
+    column.done();
   }
 }
 
-template <int Q>
-inline void tile_rows(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, int64_t depth, float* c,
-               int64_t cs, int64_t rows, __mmask16 last) {
+template <int Q, typename Out>
+inline void tile_rows(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, int64_t depth,
+                      const Out& out, int64_t rows, __mmask16 last) {
   constexpr int R = 6;  // 6 x 4 accumulators + 4 columns of b fit the 32 vector registers
   int64_t r = 0;
-  for (; r + R <= rows; r += R) tile<R, Q>(a + r * as, as, ak, b, bs, depth, c + r * cs, cs, last);
+  for (; r + R <= rows; r += R) tile<R, Q>(a + r * as, as, ak, b, bs, depth, out.rows(r), last);
   const float* ar = a + r * as;
-  float* cr = c + r * cs;
+  const Out rest = out.rows(r);
   switch (rows - r) {
-    case 1: tile<1, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 2: tile<2, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 3: tile<3, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 4: tile<4, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
-    case 5: tile<5, Q>(ar, as, ak, b, bs, depth, cr, cs, last); break;
+    case 1: tile<1, Q>(ar, as, ak, b, bs, depth, rest, last); break;
+    case 2: tile<2, Q>(ar, as, ak, b, bs, depth, rest, last); break;
+    case 3: tile<3, Q>(ar, as, ak, b, bs, depth, rest, last); break;
+    case 4: tile<4, Q>(ar, as, ak, b, bs, depth, rest, last); break;
+    case 5: tile<5, Q>(ar, as, ak, b, bs, depth, rest, last); break;
     default: break;
   }
 }
 
-// c [rows, cols] (row stride cs) = A [rows, depth] @ b [depth, cols] (row stride bs), where
-// A[r, k] = a[r * as + k * ak]: each element one ascending chain of fused multiply-adds from zero.
-inline void chain_matmul(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, float* c, int64_t cs,
-                  int64_t rows, int64_t depth, int64_t cols) {
+// out [rows, cols] gets A [rows, depth] @ b [depth, cols] (row stride bs), where A[r, k] =
+// a[r * as + k * ak]: each element one ascending chain of fused multiply-adds from zero.
+template <typename Out>
+inline void chain_matmul_to(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, const Out& out,
+                            int64_t rows, int64_t depth, int64_t cols) {
   for (int64_t j = 0; j < cols; j += 64) {
     const int64_t width = std::min<int64_t>(64, cols - j);
     const int q = int((width + 15) / 16);
     const __mmask16 last = __mmask16((1u << (width - 16 * (q - 1))) - 1u);
+    const Out block = out.cols(j);
     switch (q) {
-      case 1: tile_rows<1>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-      case 2: tile_rows<2>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-      case 3: tile_rows<3>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
-      default: tile_rows<4>(a, as, ak, b + j, bs, depth, c + j, cs, rows, last); break;
+      case 1: tile_rows<1>(a, as, ak, b + j, bs, depth, block, rows, last); break;
+      case 2: tile_rows<2>(a, as, ak, b + j, bs, depth, block, rows, last); break;
+      case 3: tile_rows<3>(a, as, ak, b + j, bs, depth, block, rows, last); break;
+      default: tile_rows<4>(a, as, ak, b + j, bs, depth, block, rows, last); break;
     }
   }
+}
+
+// c [rows, cols] (row stride cs) = A [rows, depth] @ b [depth, cols], as chain_matmul_to.
+inline void chain_matmul(const float* a, int64_t as, int64_t ak, const float* b, int64_t bs, float* c, int64_t cs,
+                         int64_t rows, int64_t depth, int64_t cols) {
+  chain_matmul_to(a, as, ak, b, bs, StoreOut{c, cs}, rows, depth, cols);
 }
 
 // dst [cols, rows] = src [rows, cols] transposed (both contiguous): 16 x 16 blocks in registers,
@@ -161,6 +230,18 @@ inline void chain_matmul(const float*, int64_t, int64_t, const float*, int64_t, 
                   int64_t) {}
 inline void transpose(const float*, int64_t, int64_t, float*) {}
 #endif
+
+// One member's dz [N, K] = (g @ w^T) * elu'(y) and db [K] = the sum of dz's rows, for g [N, H],
+// w [K, H] and y [N, K]: member_grads' input gradient, then elu_dz_member, while each tile is in
+// registers (same arithmetic); wt a [H, K] scratch.
+inline void elu_input_grad_member(const float* g, const float* w, const float* y, float* dz, float* db, float* wt,
+                                  int64_t rows, int64_t depth, int64_t width) {
+#if defined(__AVX512F__)
+  for (int64_t k = 0; k < depth; ++k) db[k] = 0.0f;
+  transpose(w, depth, width, wt);
+  chain_matmul_to(g, width, 1, wt, depth, EluGradOut{dz, y, db, depth}, rows, width, depth);
+#endif
+}
 
 // Shapes that run torch's products: no AVX-512; a contraction (K forward, N and H backward) longer
 // than kMaxChain; and where torch's bmm does not reach MKL's sgemm or reaches its matrix-vector
@@ -258,6 +339,30 @@ void input_grad(const float* __restrict__ g, const float* __restrict__ wt, float
       const float go = g[i * O + o];
       const float* __restrict__ wo = wt + o * width;
       for (int64_t k = 0; k < width; ++k) out[k] = std::fma(go, wo[k], out[k]);
+    }
+  }
+}
+
+// input_grad, then elu_dz_member on its rows as they come: dz [N, K] = dx * elu'(y), db [K] the
+// sum of dz's rows; y [N, K].
+template <int O>
+void input_grad_elu(const float* __restrict__ g, const float* __restrict__ wt, const float* __restrict__ y,
+                    float* __restrict__ dz, float* __restrict__ db, int64_t rows, int64_t width) {
+  for (int64_t k = 0; k < width; ++k) db[k] = 0.0f;
+  for (int64_t i = 0; i < rows; ++i) {
+    float* __restrict__ out = dz + i * width;
+    const float* __restrict__ yr = y + i * width;
+    const float g0 = g[i * O];
+    for (int64_t k = 0; k < width; ++k) out[k] = std::fma(g0, wt[k], 0.0f);
+    for (int o = 1; o < O; ++o) {
+      const float go = g[i * O + o];
+      const float* __restrict__ wo = wt + o * width;
+      for (int64_t k = 0; k < width; ++k) out[k] = std::fma(go, wo[k], out[k]);
+    }
+    for (int64_t k = 0; k < width; ++k) {
+      const float d = out[k] * elu_slope(yr[k]);
+      out[k] = d;
+      db[k] += d;
     }
   }
 }
