@@ -343,25 +343,19 @@ void input_grad(const float* __restrict__ g, const float* __restrict__ wt, float
   }
 }
 
-// input_grad, then elu_dz_member on its rows as they come: dz [N, K] = dx * elu'(y), db [K] the
-// sum of dz's rows; y [N, K].
+// input_grad's sums taken straight on through elu_dz_member, one pass per row: dz [N, K] =
+// dx * elu'(y) and db [K] the sum of dz's rows, for y [N, K].
 template <int O>
 void input_grad_elu(const float* __restrict__ g, const float* __restrict__ wt, const float* __restrict__ y,
                     float* __restrict__ dz, float* __restrict__ db, int64_t rows, int64_t width) {
   for (int64_t k = 0; k < width; ++k) db[k] = 0.0f;
   for (int64_t i = 0; i < rows; ++i) {
-    float* __restrict__ out = dz + i * width;
-    const float* __restrict__ yr = y + i * width;
-    const float g0 = g[i * O];
-    for (int64_t k = 0; k < width; ++k) out[k] = std::fma(g0, wt[k], 0.0f);
-    for (int o = 1; o < O; ++o) {
-      const float go = g[i * O + o];
-      const float* __restrict__ wo = wt + o * width;
-      for (int64_t k = 0; k < width; ++k) out[k] = std::fma(go, wo[k], out[k]);
-    }
+    const float* __restrict__ gi = g + i * O;
     for (int64_t k = 0; k < width; ++k) {
-      const float d = out[k] * elu_slope(yr[k]);
-      out[k] = d;
+      float v = std::fma(gi[0], wt[k], 0.0f);
+      for (int o = 1; o < O; ++o) v = std::fma(gi[o], wt[o * width + k], v);
+      const float d = v * elu_slope(y[i * width + k]);
+      dz[i * width + k] = d;
       db[k] += d;
     }
   }
