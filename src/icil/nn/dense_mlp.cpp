@@ -10,9 +10,11 @@
 // core's L2). This op runs the whole network member by member, forward and backward, so a
 // member's intermediate values stay in cache from one layer to the next. Each member's arithmetic
 // is the layer ops' own (the same loops of member_kernels.h, in the same order), so the results
-// are theirs bit for bit (tests/test_dense_mlp.py). Where a layer op would call torch's products
-// (shapes, no AVX-512) this op is that composition of layer ops; with create_graph its backward
-// recomputes the composition and differentiates it.
+// are theirs bit for bit (tests/test_dense_mlp.py). In an ELU network's backward each layer's input
+// gradient goes through elu' of the layer below as the loops produce it (input_grad_elu, the
+// EluGradOut tile sink), not in a pass of its own: the same operations on the same values. Where a
+// layer op would call torch's products (shapes, no AVX-512) this op is that composition of layer
+// ops; with create_graph its backward recomputes the composition and differentiates it.
 #include "member_kernels.h"
 
 #include <ATen/ATen.h>

@@ -1,7 +1,8 @@
 // The per-member loops of our layer operators (float32), shared by dense_layers.cpp,
 // narrow_linear.cpp and dense_mlp.cpp: ELU and ReLU, the register-tiled matrix product that
-// reproduces MKL's sums (see dense_layers.cpp), the narrow last layer's loops (see
-// narrow_linear.cpp), and the shape tests that send a layer to torch's own products instead.
+// reproduces MKL's sums (see dense_layers.cpp) with its output sinks (stored as they are, or taken
+// on through an ELU's backward), the narrow last layer's loops (see narrow_linear.cpp), and the
+// shape tests that send a layer to torch's own products instead.
 #pragma once
 
 #include <ATen/ATen.h>
