@@ -75,8 +75,10 @@ def _loop_seconds(job: TrainJob, iterations: int) -> tuple[float, float, np.ndar
     one = dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=1))
     setup, _ = _timed(one)
     full, loss = _timed(job)
-    loop = max(full - setup, 0.0) * iterations / (iterations - 1)
-    return loop, setup, loss
+    if full <= setup:
+        raise SystemExit(f"[{job.method}] {iterations} iterations of {len(job.members)} member(s) took {full:.3f} s, "
+                         f"no longer than the setup call ({setup:.3f} s): too few to time, raise --iterations")
+    return (full - setup) * iterations / (iterations - 1), setup, loss
 
 
 def _job(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member],
