@@ -108,43 +108,26 @@ void last_forward_member(const float* h2, const float* w, const float* b, float*
   }
 }
 
-// One member's last-layer gradients from g [N, O]: dw [H2, O] and dh2 [N, H2], each where set;
-// wt a scratch of H2 * O floats.
-void last_backward_member(const float* h2, const float* w, const float* g, float* dw, float* dh2, float* wt,
-                          int64_t rows, int64_t width, int64_t o) {
-  if (o > kMaxOut) return member_grads(h2, w, g, dw, dh2, wt, rows, width, o);
-  auto narrow = [&](auto out) {
-    constexpr int O = decltype(out)::value;
-    if (dw) weight_grad<O>(h2, g, dw, rows, width);
-    if (dh2) {
-      transpose_narrow<O>(w, wt, width);
-      input_grad<O>(g, wt, dh2, rows, width);
-    }
-  };
-  switch (o) {
-    case 1: narrow(std::integral_constant<int, 1>{}); break;
-    case 2: narrow(std::integral_constant<int, 2>{}); break;
-    case 3: narrow(std::integral_constant<int, 3>{}); break;
-    default: narrow(std::integral_constant<int, 4>{}); break;
-  }
-}
-
-// The same for an ELU network, whose dh2 goes straight on through elu'(h2): dw [H2, O] where set,
-// and where dz2 is set, dz2 [N, H2] = dh2 * elu'(h2) and db2 [H2] its rows' sum (elu_dz_member's).
-void last_backward_elu_member(const float* h2, const float* w, const float* g, float* dw, float* dz2, float* db2,
-                              float* wt, int64_t rows, int64_t width, int64_t o) {
+// One member's last-layer gradients from g [N, O]: dw [H2, O] where set, and where dx is set its
+// input gradient dh2 [N, H2], or for an ELU network (db set) dz2 = dh2 * elu'(h2) [N, H2] and
+// db [H2] the sum of its rows (elu_dz_member's arithmetic) as the loops produce dh2; wt a scratch
+// of H2 * O floats.
+void last_backward_member(const float* h2, const float* w, const float* g, float* dw, float* dx, float* db,
+                          float* wt, int64_t rows, int64_t width, int64_t o) {
   if (o > kMaxOut) {
-    if (dw) chain_matmul(h2, 1, width, g, o, dw, o, width, rows, o);  // member_grads' dw
-    if (dz2) elu_input_grad_member(g, w, h2, dz2, db2, wt, rows, width, o);
+    member_grads(h2, w, g, dw, db ? nullptr : dx, wt, rows, width, o);
+    if (db && dx) elu_input_grad_member(g, w, h2, dx, db, wt, rows, width, o);
     return;
   }
   auto narrow = [&](auto out) {
     constexpr int O = decltype(out)::value;
     if (dw) weight_grad<O>(h2, g, dw, rows, width);
-    if (dz2) {
-      transpose_narrow<O>(w, wt, width);
-      input_grad_elu<O>(g, wt, h2, dz2, db2, rows, width);
-    }
+    if (!dx) return;
+    transpose_narrow<O>(w, wt, width);
+    if (db)
+      input_grad_elu<O>(g, wt, h2, dx, db, rows, width);
+    else
+      input_grad<O>(g, wt, dx, rows, width);
   };
   switch (o) {
     case 1: narrow(std::integral_constant<int, 1>{}); break;
@@ -185,18 +168,9 @@ std::array<Tensor, 3> network_forward(const variable_list& t) {
   return {h1, h2, out};
 }
 
-// A hidden layer's backward for one member from the gradient gy [N, H] of its output y: dz
-// (dense_elu's loop for ELU, with db row by row into db; threshold_backward's for ReLU, whose db
-// the caller sums with torch afterwards), then dw [K, H] and dx [N, K] where set.
-template <Hidden H>
-void hidden_backward_member(const float* x, const float* w, const float* y, const float* gy, float* dz, float* db,
-                            float* dw, float* dx, float* wt, int64_t rows, int64_t depth, int64_t width) {
-  if constexpr (H == Hidden::kElu) {
-    elu_dz_member(gy, y, dz, db, rows, width);
-  } else {
-    for (int64_t i = 0; i < rows * width; ++i) dz[i] = relu_grad(gy[i], y[i]);
-  }
-  member_grads(x, w, dz, dw, dx, wt, rows, depth, width);
+// ReLU's backward (threshold_backward's loop): dz [n] = g where y > 0, else 0.
+void relu_dz(const float* g, const float* y, float* dz, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) dz[i] = relu_grad(g[i], y[i]);
 }
 
 // Whether g is a broadcast (a stride of 0, as the gradient of a sum arrives): on one, torch's
@@ -225,13 +199,13 @@ variable_list network_backward(const variable_list& t, const Tensor& h1, const T
   const bool need_dh2 = need_dh1 || need[3] || need[4];
   // ELU's biases are summed row by row in the loop; ReLU's with torch from the whole dz, as
   // dense_relu's backward (baddbmm's) does.
-  constexpr bool kLoopBias = H == Hidden::kElu;
-  if (kLoopBias) {
+  constexpr bool kElu = H == Hidden::kElu;
+  if (kElu) {
     if (need[2]) grads[2] = at::empty_like(t[2]);
     if (need[4]) grads[4] = at::empty_like(t[4]);
   }
   Tensor dz1_all, dz2_all;
-  if (!kLoopBias) {
+  if (!kElu) {
     if (need[2]) dz1_all = at::empty_like(h1);
     if (need[4]) dz2_all = at::empty_like(h2);
   }
@@ -251,49 +225,45 @@ variable_list network_backward(const variable_list& t, const Tensor& h1, const T
   float* dz2p = dz2_all.defined() ? dz2_all.mutable_data_ptr<float>() : nullptr;
   at::parallel_for(0, s.members, 1, [&](int64_t begin, int64_t end) {
     const int64_t widest = std::max({s.k, s.h1, s.h2, s.out});
-    std::vector<float> dh2(s.rows * s.h2), dz2(s.rows * s.h2), dh1(s.rows * s.h1), dz1(s.rows * s.h1),
-        wt(widest * widest), sums(std::max(s.h1, s.h2));
+    // An ELU network's input gradients go on through elu' of the layer below as the loops produce
+    // them (into dz, with the bias sums); a ReLU network's go to dh, then through relu'.
+    std::vector<float> dh2(kElu ? 0 : s.rows * s.h2), dh1(kElu ? 0 : s.rows * s.h1), dz2(s.rows * s.h2),
+        dz1(s.rows * s.h1), wt(widest * widest), sums(std::max(s.h1, s.h2));
     for (int64_t m = begin; m < end; ++m) {
       const float* xm = p[0] + m * s.rows * s.k;
       const float* h1m = h1p + m * s.rows * s.h1;
       const float* h2m = h2p + m * s.rows * s.h2;
-      auto at_member = [m](float* base, int64_t size) { return base ? base + m * size : nullptr; };
       const float* w1m = p[1] + m * s.k * s.h1;
       const float* w2m = p[3] + m * s.h1 * s.h2;
-      const float* w3m = p[5] + m * s.h2 * s.out;
+      auto at_member = [m](float* base, int64_t size) { return base ? base + m * size : nullptr; };
       float* dz2m = dz2p ? dz2p + m * s.rows * s.h2 : dz2.data();
-      float* db2m = kLoopBias && d[4] ? d[4] + m * s.h2 : sums.data();
       float* dz1m = dz1p ? dz1p + m * s.rows * s.h1 : dz1.data();
-      float* db1m = kLoopBias && d[2] ? d[2] + m * s.h1 : sums.data();
-      if constexpr (H == Hidden::kElu) {
-        // Each layer's input gradient goes through the ELU below it as the loops produce it.
-        if (!torch_last)
-          last_backward_elu_member(h2m, w3m, gp + m * s.rows * s.out, at_member(d[5], s.h2 * s.out),
-                                   need_dh2 ? dz2m : nullptr, db2m, wt.data(), s.rows, s.h2, s.out);
-        if (!need_dh2) continue;
-        if (torch_last) elu_dz_member(dh2p + m * s.rows * s.h2, h2m, dz2m, db2m, s.rows, s.h2);
-        member_grads(h1m, w2m, dz2m, at_member(d[3], s.h1 * s.h2), nullptr, wt.data(), s.rows, s.h1, s.h2);
-        if (!need_dh1) continue;
+      float* db2m = d[4] ? d[4] + m * s.h2 : sums.data();  // ELU's bias sums (a scratch where not asked)
+      float* db1m = d[2] ? d[2] + m * s.h1 : sums.data();
+      if (!torch_last)
+        last_backward_member(h2m, p[5] + m * s.h2 * s.out, gp + m * s.rows * s.out, at_member(d[5], s.h2 * s.out),
+                             need_dh2 ? (kElu ? dz2m : dh2.data()) : nullptr, kElu ? db2m : nullptr, wt.data(), s.rows,
+                             s.h2, s.out);
+      if (!need_dh2) continue;
+      const float* dh2m = torch_last ? dh2p + m * s.rows * s.h2 : dh2.data();
+      if (!kElu)
+        relu_dz(dh2m, h2m, dz2m, s.rows * s.h2);
+      else if (torch_last)
+        elu_dz_member(dh2m, h2m, dz2m, db2m, s.rows, s.h2);
+      member_grads(h1m, w2m, dz2m, at_member(d[3], s.h1 * s.h2), kElu || !need_dh1 ? nullptr : dh1.data(), wt.data(),
+                   s.rows, s.h1, s.h2);
+      if (!need_dh1) continue;
+      if (kElu)
         elu_input_grad_member(dz2m, w2m, h1m, dz1m, db1m, wt.data(), s.rows, s.h1, s.h2);
-        member_grads(xm, w1m, dz1m, at_member(d[1], s.k * s.h1), at_member(d[0], s.rows * s.k), wt.data(), s.rows,
-                     s.k, s.h1);
-      } else {
-        if (!torch_last)
-          last_backward_member(h2m, w3m, gp + m * s.rows * s.out, at_member(d[5], s.h2 * s.out),
-                               need_dh2 ? dh2.data() : nullptr, wt.data(), s.rows, s.h2, s.out);
-        if (!need_dh2) continue;
-        const float* dh2m = torch_last ? dh2p + m * s.rows * s.h2 : dh2.data();
-        hidden_backward_member<H>(h1m, w2m, h2m, dh2m, dz2m, db2m, at_member(d[3], s.h1 * s.h2),
-                                  need_dh1 ? dh1.data() : nullptr, wt.data(), s.rows, s.h1, s.h2);
-        if (!need_dh1) continue;
-        hidden_backward_member<H>(xm, w1m, h1m, dh1.data(), dz1m, db1m, at_member(d[1], s.k * s.h1),
-                                  at_member(d[0], s.rows * s.k), wt.data(), s.rows, s.k, s.h1);
-      }
+      else
+        relu_dz(dh1.data(), h1m, dz1m, s.rows * s.h1);
+      member_grads(xm, w1m, dz1m, at_member(d[1], s.k * s.h1), at_member(d[0], s.rows * s.k), wt.data(), s.rows, s.k,
+                   s.h1);
     }
   });
   const auto bias_sum = [](const Tensor& dz, const Tensor& bias) { return at::sum_to(dz, bias.sizes()); };
   if (need[6]) grads[6] = bias_sum(g_in, t[6]);  // as narrow_linear's and dense_linear's backward (on g as it came)
-  if (!kLoopBias) {
+  if (!kElu) {
     if (need[4]) grads[4] = bias_sum(dz2_all, t[4]);
     if (need[2]) grads[2] = bias_sum(dz1_all, t[2]);
   }
