@@ -19,8 +19,7 @@ stages:
       - experts.untrained_nets
       - experts.seed
       - experts.agents.${item.env}
-      - train.hidden
-      - train.activation
+      - train.network
     outs:
       - data/experts/${item.env}
 
@@ -80,6 +79,7 @@ stages:
       - data/demos/${item.env}.npz
       - runs/ebm/${item.env}
     params: &train_params
+      - envs.${item.env}
       - grid.n_traj
       - grid.repetitions
       - grid.seed

@@ -88,14 +88,12 @@ train:                      # appendix E.2, shared by every method
   iterations: 10000
   batch_size: 64
   learning_rate: 0.001
-  hidden: [64, 64]
-  activation: elu
+  network: {hidden: [64, 64], activation: elu}   # every network of every method, unless methods.<m>.networks names its role
   log_every: 100
   on_nonfinite: error       # or mark_failed
 
 ebm:                        # stage `ebm`: energy model of the expert observations (appendix B)
-  hidden: [64, 64]
-  activation: relu
+  network: {hidden: [64, 64], activation: relu}
   iterations: 1000
   batch_size: 64            # N
   learning_rate: 0.001
@@ -117,6 +115,7 @@ ebm_mimic:                  # the same for MIMIC-III (appendix B): K = 50, N = 1
 methods:
   bc: {}
   icil: &icil               # appendix C, Algorithm 2; every term's weight defaults to 1
+    # networks: {psi: {hidden: [128, 128], activation: elu}}   # a role's own network (phi, mu, g_s, g_eta, psi, c_s, mine, policy)
     rep_size: 16            # size of the causal and noise representations (released code: 16)
     w_inv: 1.0
     w_dyn: 1.0
@@ -148,7 +147,9 @@ methods:
     nu_grad_penalty: 10.0   # reference code's nu_reg
     orthogonal_reg: 0.0001  # reference code's actor regulariser
     gumbel_temperature: 1.0
-    activation: relu        # actor and nu are 2x64 ReLU (appendix E.2)
+    networks:               # actor and nu are 2x64 ReLU (appendix E.2)
+      actor: {hidden: [64, 64], activation: relu}
+      nu: {hidden: [64, 64], activation: relu}
   # IRMv1 variants (appendix D): the base method's knobs under its name, IRMv1's under `irm`.
   bc_irm:
     bc: {}
@@ -186,7 +187,8 @@ studies:                    # appendix F
 runtime:
   torch_threads: 1
   workers: 0               # worker processes per stage; 0 = one per core
-  device: cpu
+  device: auto             # auto (CUDA when present) | cpu | cuda
+  operators: auto          # our CPU operators where they build and pass a self-check | ours | torch
   progress: true
 
 tracking:
@@ -234,7 +236,6 @@ mimic_train:                # the policy's settings for MIMIC (appendix E.2: as 
   iterations: 10000
   batch_size: 64
   learning_rate: 0.001
-  hidden: [64, 64]
-  activation: elu
+  network: {hidden: [64, 64], activation: elu}
   log_every: 100
   on_nonfinite: error

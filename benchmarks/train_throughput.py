@@ -190,7 +190,7 @@ def _icil_flops_per_member_iteration(job: TrainJob) -> float:
     from icil.data import demos as demo_io
     from icil.ebm import load_energy
     from icil.methods.registry import build_method
-    from icil.nn.batched import reference_layers
+    from icil.nn import accel
     from icil.training import MemberData, MinibatchSampler
 
     members = job.members[:1]
@@ -198,7 +198,7 @@ def _icil_flops_per_member_iteration(job: TrainJob) -> float:
     method.set_energy_model(load_energy(job.energy_path, [m.seed for m in members]))
     data = MemberData.from_demos(demo_io.load(job.demos_path), members, job.pool_stride)
     batch = MinibatchSampler(data, members, job.train.batch_size // job.task.n_envs).sample()
-    with FlopCounterMode(display=False) as counter, reference_layers():
+    with FlopCounterMode(display=False) as counter, accel.torch_operators():
         method.train_step(batch, 0)
     return float(counter.get_total_flops())
 

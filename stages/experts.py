@@ -46,7 +46,7 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
     vecnorm = tmp / VECNORMALIZE_FILE
     expert = ExpertPolicy.load(tmp / MODEL_FILE, vecnorm if vecnorm.exists() else None)
     row = table3_row(gym_id, lambda s, active: expert.act(s), params.experts.table3_episodes,
-                     params.experts.untrained_nets, params.train.hidden, params.train.activation,
+                     params.experts.untrained_nets, params.train.network.hidden, params.train.network.activation,
                      params.experts.seed)
     table3 = {"env": env, "gym_id": gym_id, "algo": agent.algo, "training": training,
               "paper_random": agent.paper_random, "paper_expert": agent.paper_expert, **row}

@@ -23,7 +23,7 @@ def main() -> None:
     task = TaskSpec(demos.obs_dim, int(demos.meta["n_actions"]), demos.n_envs)
     group = members(demos, params.mimic.repetitions, params.grid.seed)
     job = TrainJob(params.method_kind(args.method), method_cfg, task, params.mimic_train, demos_path, group, 0, ENV,
-                   params.runtime.progress, params.runtime.torch_threads, Path(args.ebm) / "model.pt")
+                   params.runtime.progress, params.runtime.torch_threads, Path(args.ebm) / "model.pt", params.runtime.device)
     dataset = "synthetic" if demos.meta["synthetic"] else "mimic-iii-v1.4"
     tags = {"env": ENV, "method": args.method, "dataset": dataset, "synthetic": str(demos.meta["synthetic"]).lower()}
     with stage_run(params.tracking.enabled, repo_root(), "mimic_train", f"mimic_train@{args.method}", tags,

@@ -25,13 +25,15 @@ def main() -> None:
         demos = demo_io.load(demos_path)
     except demo_io.DemoFormatError as err:
         raise SystemExit(f"error: {err}") from None
-    task = TaskSpec(demos.obs_dim, task_info(demos.meta["gym_id"]).n_actions, demos.n_envs)
+    env_cfg = params.env(args.env)
+    task = TaskSpec(demos.observations.shape[1:], task_info(demos.meta["gym_id"]).n_actions, demos.n_envs,
+                    env_cfg.encoder, env_cfg.decoder, args.env)
     grid = params.grid
     members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
                for r in range(grid.repetitions)]
     job = TrainJob(params.method_kind(args.method), method_cfg, task, params.train, demos_path, members,
                    params.demos.trajectories_per_env // grid.repetitions, args.env, params.runtime.progress,
-                   params.runtime.torch_threads, Path(args.ebm) / "model.pt")
+                   params.runtime.torch_threads, Path(args.ebm) / "model.pt", params.runtime.device)
     tags = {"env": args.env, "method": args.method}
     with stage_run(params.tracking.enabled, repo_root(), "train", f"train@{args.env}-{args.method}", tags,
                    params.tracking.experiment_prefix) as tracker:

@@ -16,7 +16,7 @@ from icil.methods.registry import build_method
 from icil.methods.valuedice import ValueDICE
 from icil.training import NonFiniteLossError, TrainJob, train_members
 
-TASK = TaskSpec(obs_dim=2, n_actions=3, n_envs=2)
+TASK = TaskSpec(obs_shape=2, n_actions=3, n_envs=2)
 EXPERT_PROBS = torch.tensor([0.6, 0.3, 0.1])
 
 
@@ -134,7 +134,7 @@ def test_valuedice_actor_learns_only_through_its_gumbel_actions(monkeypatch: pyt
 def test_valuedice_orthogonality_penalises_off_diagonal_gram_entries() -> None:
     method: ValueDICE = build_method("valuedice", default_config("valuedice"), TASK, TrainConfig(), [1, 2])
     expected = torch.zeros(2)
-    for layer in (method.actor.net[0], method.actor.net[2], method.actor.net[4]):
+    for layer in method.actor.mlp.linears:
         for m in range(2):
             w = layer.weight[m].detach()
             gram = w.T @ w

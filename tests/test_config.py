@@ -31,7 +31,7 @@ def test_repository_params_are_valid() -> None:
     (lambda d: d["train"].update(batch_sise=32), "train.batch_sise"),
     (lambda d: d["train"].update(batch_size="many"), "train.batch_size"),
     (lambda d: d["train"].update(learning_rate=-1.0), "train.learning_rate"),
-    (lambda d: d["train"].update(activation="gelu"), "train.activation"),
+    (lambda d: d["train"]["network"].update(activation="gelu"), "train.network.activation"),
     (lambda d: d["methods"]["bc_irm"]["irm"].update(penalty_weight=-3), "methods.bc_irm.irm.penalty_weight"),
     (lambda d: d["methods"]["bc_irm"]["irm"].update(lambda_=3), "methods.bc_irm.irm.lambda_"),
     (lambda d: d["experts"]["agents"]["cartpole"].update(algo="sac"), "experts.agents.cartpole.algo"),

@@ -57,7 +57,7 @@ def test_released_code_variant(term: str, expected: set[str], batch: Batch) -> N
     weights = {f"w_{t}": float(t == term) for t in TERMS}
     method = icil(TaskSpec(7, 2, 2), [1, 2], released_code=True, **weights)
     assert updated_groups(method, batch) == expected | OWN
-    stepped = [set(map(id, opt.params)) for opt in method.optimisers]
+    stepped = [set(map(id, opt.params)) for opt in method.optimisers()]
     for p in [*method.phi.parameters(), *method.policy.parameters()]:
         assert sum(id(p) in s for s in stepped) == 2  # phi and pi take two Adam steps per iteration
 

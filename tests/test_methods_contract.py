@@ -98,7 +98,7 @@ def test_training_imitates_the_expert(name: str, cartpole_demos: Path, cartpole_
 
 @pytest.mark.parametrize("name", ALL_METHODS)
 def test_policy_logits_shape_and_every_parameter_learns(name: str) -> None:
-    task = TaskSpec(obs_dim=7, n_actions=3, n_envs=2)
+    task = TaskSpec(obs_shape=7, n_actions=3, n_envs=2)
     method = with_energy(build_method(name, default_config(name), task, TrainConfig(), [1, 2, 3]))
     obs = torch.randn(3, 2, 8, 7)
     batch = Batch(obs, torch.randint(0, 3, (3, 2, 8)), torch.randn(3, 2, 8, 7))
@@ -137,7 +137,7 @@ def test_a_method_without_next_obs_trains_the_same(name: str) -> None:
 
 def test_bc_recovers_the_expert_action_distribution() -> None:
     """One state, an expert that picks action 0/1/2 with probabilities 0.6/0.3/0.1."""
-    task = TaskSpec(obs_dim=2, n_actions=3, n_envs=2)
+    task = TaskSpec(obs_shape=2, n_actions=3, n_envs=2)
     method = build_method("bc", default_config("bc"), task, TrainConfig(learning_rate=1e-2), [5, 6])
     probs = torch.tensor([0.6, 0.3, 0.1])
     gen = torch.Generator().manual_seed(0)

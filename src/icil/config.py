@@ -47,11 +47,52 @@ class GridConfig:
     seed: int = bounded(0, ge=0, doc="root seed; every member, demonstration and test factor derives from it")
 
 
+ACTIVATION_CHOICES = ("elu", "relu", "tanh")
+
+
+@dataclass
+class EncoderConfig:
+    """A convolutional encoder for frame observations [C, H, W] (appendix E.2: 32-64-64 filters, then
+    a 64-unit layer, ReLU): conv layer i has ``channels[i]`` filters of ``kernels[i]`` with ``strides[i]``."""
+
+    channels: list[int] = bounded([32, 64, 64], doc="filters of each convolutional layer")
+    kernels: list[int] = bounded([8, 4, 3], doc="kernel size of each layer")
+    strides: list[int] = bounded([4, 2, 1], doc="stride of each layer")
+    features: int = bounded(64, ge=1, doc="units of the dense layer after the convolutions")
+    activation: str = bounded("relu", choices=ACTIVATION_CHOICES)
+
+
+@dataclass
+class DecoderConfig:
+    """A transposed-convolution decoder back to a frame (appendix E.2, ICIL's psi: 64 and 64x7x7 units,
+    then transposed convolutions). Layer i has ``channels[i]`` filters (the last has the frame's
+    channels), ``kernels[i]`` and ``strides[i]``; it must reach the frame's height and width."""
+
+    start: list[int] = bounded([64, 7, 7], doc="[channels, height, width] the dense layers reshape to")
+    channels: list[int] = bounded([64, 32], doc="filters of every transposed convolution but the last")
+    kernels: list[int] = bounded([3, 4, 8], doc="kernel size of each transposed convolution")
+    strides: list[int] = bounded([1, 2, 4], doc="stride of each transposed convolution")
+    activation: str = bounded("relu", choices=ACTIVATION_CHOICES)
+
+
+@dataclass
+class NetworkConfig:
+    """One network of the factory (:mod:`icil.nn.factory`): an MLP of ``hidden`` widths and
+    ``activation`` (the last layer linear), behind the task's encoder where its input is a frame and
+    before the task's decoder where its output is one."""
+
+    hidden: list[int] = bounded([64, 64], doc="hidden widths (any depth; [] = one linear layer)")
+    activation: str = bounded("elu", choices=ACTIVATION_CHOICES)
+
+
 @dataclass
 class EnvConfig:
-    """One control task."""
+    """One task. ``encoder`` / ``decoder`` describe the convolutional networks of a task whose
+    observations are frames; a task of vector observations leaves them null."""
 
     gym_id: str = "CartPole-v1"
+    encoder: Optional[EncoderConfig] = None
+    decoder: Optional[DecoderConfig] = None
 
 
 @dataclass
@@ -116,8 +157,8 @@ class TrainConfig:
     iterations: int = bounded(10_000, ge=1)
     batch_size: int = bounded(64, ge=1, doc="transitions per member per iteration, split evenly over training environments")
     learning_rate: float = bounded(1e-3, gt=0.0)
-    hidden: list[int] = bounded([64, 64], doc="policy network hidden widths")
-    activation: str = bounded("elu", choices=("elu", "relu", "tanh"))
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Every network of every method, unless the method's ``networks`` names the role."""
     log_every: int = bounded(100, ge=1, doc="iterations between recorded training-curve points")
     on_nonfinite: str = bounded("error", choices=("error", "mark_failed"),
                                 doc="a member whose loss is non-finite stops the run, or is marked failed")
@@ -137,8 +178,7 @@ class IRMConfig:
 class EBMConfig:
     """Stage `ebm`, appendix B / Algorithm 1 (control tasks; `ebm_mimic` holds MIMIC's values)."""
 
-    hidden: list[int] = bounded([64, 64])
-    activation: str = bounded("relu", choices=("relu", "elu", "tanh"))
+    network: NetworkConfig = field(default_factory=lambda: NetworkConfig(activation="relu"))
     iterations: int = bounded(1000, ge=1)
     batch_size: int = bounded(64, ge=1, doc="N: positives and negatives per iteration")
     learning_rate: float = bounded(1e-3, gt=0.0)
@@ -277,7 +317,9 @@ class RuntimeConfig:
 
     torch_threads: int = bounded(1, ge=1)
     workers: int = bounded(0, ge=0, doc="processes the members of a train/evaluate stage are split over; 0 = one per core")
-    device: str = bounded("cpu", choices=("cpu",))
+    device: str = bounded("auto", choices=("auto", "cpu", "cuda"), doc="auto = CUDA when present")
+    operators: str = bounded("auto", choices=("auto", "ours", "torch"),
+                             doc="our CPU operators (auto: where they build and pass a self-check) or torch's")
     progress: bool = True
 
     def n_workers(self) -> int:

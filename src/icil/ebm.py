@@ -1,6 +1,7 @@
 """The energy model of the expert observations (appendix B, Algorithm 1), on the member axis.
 
-Each member fits its own energy E(x) (a 2x64 ReLU MLP) to its own demonstrations by persistent
+Each member fits its own energy E(x) (``ebm.network``, the appendix's 2x64 ReLU MLP; behind the
+task's convolutional encoder for frames) to its own demonstrations by persistent
 contrastive divergence: negatives start from a replay buffer (probability 1 - reinit) or from
 U(-1, 1), take K Langevin steps ``x <- x - alpha * grad_x E(x) + omega``, omega ~ N(0, sigma^2),
 are detached, and go back into the buffer. The loss is
@@ -20,10 +21,11 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from icil.config import EBMConfig
-from icil.methods.base import adam
-from icil.nn.batched import BatchedMLP, member_generators
+from icil.config import EBMConfig, EncoderConfig, parse_section
+from icil.nn.batched import member_generators
+from icil.nn.factory import MemberNetwork
 from icil.nn.groups import member_groups
+from icil.nn.optim import MemberAdam
 from icil.seeding import derive_seed
 
 if TYPE_CHECKING:
@@ -33,15 +35,18 @@ if TYPE_CHECKING:
 class EnergyModel(torch.nn.Module):
     """M energy networks with each member's input standardisation.
 
-    mean, std: [M, 1, D]; forward: x [M, B, D] -> energies [M, B].
+    obs_shape: one observation's shape (an int for vectors); mean, std: [M, 1, *obs_shape];
+    forward: x [M, B, *obs_shape] -> energies [M, B].
     """
 
-    def __init__(self, obs_dim: int, cfg: EBMConfig, seeds: list[int]):
+    def __init__(self, obs_shape: tuple[int, ...] | int, cfg: EBMConfig, seeds: list[int],
+                 encoder: EncoderConfig | None = None):
         super().__init__()
+        shape = (obs_shape,) if isinstance(obs_shape, int) else tuple(obs_shape)
         gens = member_generators([derive_seed(s, "energy-init") for s in seeds])
-        self.net = BatchedMLP(obs_dim, 1, cfg.hidden, cfg.activation, gens)
-        self.register_buffer("mean", torch.zeros(len(seeds), 1, obs_dim))
-        self.register_buffer("std", torch.ones(len(seeds), 1, obs_dim))
+        self.net = MemberNetwork(shape, (1,), cfg.network, gens, encoder=encoder)
+        self.register_buffer("mean", torch.zeros(len(seeds), 1, *shape))
+        self.register_buffer("std", torch.ones(len(seeds), 1, *shape))
 
     def scale(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std
@@ -96,7 +101,7 @@ class PCDTrainer:
             self.model.std.copy_(var.sqrt().clamp(min=1e-3))
         self.gens = member_generators([derive_seed(s, "energy-pcd") for s in seeds])
         self.buffer = torch.stack([torch.rand(cfg.buffer_size, d, generator=g) * 2 - 1 for g in self.gens])
-        self.opt = adam(self.model.parameters(), cfg.learning_rate)
+        self.opt = MemberAdam(self.model.parameters(), cfg.learning_rate)
         self.offsets = (torch.arange(m) * data.shape[1]).reshape(m, 1)
 
     def _draws(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -149,7 +154,7 @@ class PCDTrainer:
         return EBMHistory(*(torch.stack([r[i] for r in rows]) for i in range(3)))
 
 
-ENERGY_VERSION = 1
+ENERGY_VERSION = 2
 
 
 def pooled_observations(data: MemberData) -> tuple[torch.Tensor, torch.Tensor]:
@@ -179,10 +184,14 @@ def diagnostics(trainer: PCDTrainer, n_random: int = 1000) -> dict[str, list[flo
             "expert_below_random": (e_data < e_random).tolist()}
 
 
-def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_dim: int,
-                state_dict: dict[str, torch.Tensor]) -> None:
+def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_shape: tuple[int, ...] | int,
+                state_dict: dict[str, torch.Tensor], encoder: EncoderConfig | None = None) -> None:
     """Write the members' energy models (``state_dict`` of an :class:`EnergyModel`)."""
-    torch.save({"format_version": ENERGY_VERSION, "env": env, "obs_dim": obs_dim, "config": dataclasses.asdict(cfg),
+    from icil.nn.device import stage_provenance
+
+    shape = [obs_shape] if isinstance(obs_shape, int) else list(obs_shape)
+    torch.save({"format_version": ENERGY_VERSION, "provenance": stage_provenance(), "env": env, "obs_shape": shape, "config": dataclasses.asdict(cfg),
+                "encoder": None if encoder is None else dataclasses.asdict(encoder),
                 "members": [m.__dict__ for m in members], "state_dict": state_dict}, path)
 
 
@@ -201,7 +210,8 @@ def load_energy(path: Path, seeds: list[int]) -> EnergyModel:
     if missing:
         raise ValueError(f"energy model {path} has no member with seed {missing[0]} (re-run `dvc repro ebm`)")
     index = torch.tensor([saved.index(s) for s in seeds])
-    model = EnergyModel(raw["obs_dim"], EBMConfig(**raw["config"]), seeds)
+    encoder = None if raw.get("encoder") is None else parse_section(raw["encoder"], EncoderConfig, "encoder")
+    model = EnergyModel(tuple(raw["obs_shape"]), parse_section(raw["config"], EBMConfig, "ebm"), seeds, encoder)
     model.load_state_dict({k: v.index_select(0, index) for k, v in raw["state_dict"].items()})
     return model.eval()
 

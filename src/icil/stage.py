@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from icil.config import ConfigError, Params, load_params
+from icil.nn import accel
+from icil.nn.device import provenance, resolve_device
 
 if TYPE_CHECKING:
     from icil.data.demos import Demonstrations
@@ -65,15 +67,23 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None) -> 
 
 
 def setup(params_path: str, overrides: list[str] | None = None) -> Params:
-    """Validate the params file (with ``overrides``) and apply the runtime settings; exit naming
-    the key on a bad value."""
+    """Validate the params file (with ``overrides``) and apply the runtime settings: threads, the
+    device (``runtime.device`` becomes ``cpu`` or ``cuda``) and the operators (our CPU operators are
+    built and checked once here, see :mod:`icil.nn.accel`); exit naming the key on a bad value."""
     try:
         params = load_params(params_path, overrides)
-    except ConfigError as err:
+        params.runtime.device = resolve_device(params.runtime.device)
+        accel.configure(params.runtime.operators)
+    except (ConfigError, accel.OperatorsUnavailable) as err:
         raise SystemExit(f"error: {err}") from None
     torch.set_num_threads(params.runtime.torch_threads)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     return params
+
+
+def run_provenance(params: Params) -> dict[str, str]:
+    """CPU capability, device and operators of this stage (for metadata and MLflow tags)."""
+    return provenance(params.runtime.device)
 
 
 def repo_root() -> Path:

@@ -159,8 +159,11 @@ def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mappi
     name = f"{prefix}/{family}"
     exp = client.get_experiment_by_name(name)
     experiment_id = exp.experiment_id if exp else client.create_experiment(name)
+    from icil.nn.device import stage_provenance
+
     base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
-            "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"), **tags}
+            "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"),
+            **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
     run = client.create_run(experiment_id, tags={**base, "mlflow.runName": run_name})
     tracker = MlflowTracker(client, run.info.run_id, experiment_id, base)
     try:

@@ -51,7 +51,7 @@ class NonFiniteLossError(RuntimeError):
 class MemberData:
     """The members' demonstrations as one table of distinct transitions.
 
-    obs, next_obs: float32 [R, D]; actions: int64 [R]; start, counts: int64 [M, E]: member m's
+    obs, next_obs: float32 [R, *obs_shape]; actions: int64 [R]; start, counts: int64 [M, E]: member m's
     environment e holds the ``counts[m, e]`` table rows from ``start[m, e]`` on. Members whose
     transitions are a prefix of another member's (one repetition's smaller N_traj, or all members
     when the pool stride is 0) point into the same rows, so the table, which every minibatch gathers
@@ -94,6 +94,10 @@ class MemberData:
     def n_envs(self) -> int:
         return self.start.shape[1]
 
+    def to(self, device: torch.device) -> "MemberData":
+        """The table on ``device`` (start and counts stay on the CPU: the sampler draws there)."""
+        return MemberData(self.obs.to(device), self.next_obs.to(device), self.actions.to(device), self.start, self.counts)
+
     def rows(self, member: int, env: int) -> slice:
         """The table rows of ``member``'s environment ``env``."""
         first = int(self.start[member, env])
@@ -115,7 +119,7 @@ class MinibatchSampler:
         self.with_next = with_next
         self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
         self.offsets = data.start.reshape(1, data.n_members, data.n_envs, 1)
-        row_bytes = data.obs.shape[1] * 4 * (2 if with_next else 1) + 8
+        row_bytes = data.obs[0].numel() * data.obs.element_size() * (2 if with_next else 1) + 8
         self.ahead = max(1, min(INDEX_CHUNK, GATHER_BYTES // (row_bytes * data.start.numel() * per_env)))
         self._chunk: torch.Tensor | None = None
         self._pos = INDEX_CHUNK
@@ -133,12 +137,12 @@ class MinibatchSampler:
     def _gather(self) -> None:
         """The minibatches of iterations [pos, pos + ahead) of the index chunk."""
         chunk = self._chunk[self._pos:self._pos + self.ahead]  # [n, M, E, b]
-        index = chunk.reshape(-1)
         data = self.data
-        d = data.obs.shape[1]
-        self._gathered = (data.obs.index_select(0, index).reshape(*chunk.shape, d),
+        index = chunk.reshape(-1).to(data.obs.device)
+        shape = data.obs.shape[1:]
+        self._gathered = (data.obs.index_select(0, index).reshape(*chunk.shape, *shape),
                           data.actions.index_select(0, index).reshape(chunk.shape),
-                          data.next_obs.index_select(0, index).reshape(*chunk.shape, d) if self.with_next else None)
+                          data.next_obs.index_select(0, index).reshape(*chunk.shape, *shape) if self.with_next else None)
         self._gathered_from, self._gathered_to = self._pos, self._pos + len(chunk)
 
     def sample(self) -> Batch:
@@ -185,6 +189,7 @@ class TrainJob:
     progress: bool = True
     torch_threads: int = 1
     energy_path: Path | None = None
+    device: str = "cpu"
 
 
 def train_members(job: TrainJob, position: int = 0) -> TrainResult:
@@ -195,12 +200,13 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     keep_freed_memory()
     start = time.perf_counter()
     demos = demo_io.load(job.demos_path)
-    data = MemberData.from_demos(demos, job.members, job.pool_stride)
-    method = build_method(job.method, job.method_config, job.task, job.train, [m.seed for m in job.members])
+    device = torch.device(job.device)
+    data = MemberData.from_demos(demos, job.members, job.pool_stride).to(device)
+    method = build_method(job.method, job.method_config, job.task, job.train, [m.seed for m in job.members]).to(device)
     if method.needs_energy_model:
         if job.energy_path is None:
             raise ValueError(f"method {job.method!r} needs the energy model of the `ebm` stage")
-        method.set_energy_model(load_energy(job.energy_path, [m.seed for m in job.members]))
+        method.set_energy_model(load_energy(job.energy_path, [m.seed for m in job.members]).to(device))
     sampler = MinibatchSampler(data, job.members, job.train.batch_size // job.task.n_envs, method.uses_next_obs)
     n = len(job.members)
     failed_at = np.full(n, -1, np.int64)
@@ -213,13 +219,13 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
         metrics = method.train_step(sampler.sample(), it)
         bad = ~torch.isfinite(metrics["loss"])
         if bool(bad.any()):
-            _handle_nonfinite(job, bad.numpy(), failed_at, it)
+            _handle_nonfinite(job, bad.cpu().numpy(), failed_at, it)
         for k, v in metrics.items():
             sums[k] = sums[k] + v if k in sums else v.clone()
         if (it + 1) % job.train.log_every == 0 or it + 1 == job.train.iterations:
             window = (it % job.train.log_every) + 1
             for k, v in sums.items():
-                history.setdefault(k, []).append((v / window).double().numpy())
+                history.setdefault(k, []).append((v / window).double().cpu().numpy())
             logged.append(it + 1)
             sums = {}
             ok = failed_at < 0
@@ -227,7 +233,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
                 bar.set_postfix(loss=f"{history['loss'][-1][ok].mean():.4f}")
     bar.close()
     return TrainResult(
-        state_dict={k: v.detach().clone() for k, v in method.state_dict().items()},
+        state_dict={k: v.detach().cpu().clone() for k, v in method.state_dict().items()},
         history={k: np.stack(v) for k, v in history.items()},
         iterations=np.asarray(logged, np.int64),
         failed=failed_at >= 0,
@@ -288,7 +294,7 @@ def load_method(name: str, config: Any, task: TaskSpec, train: TrainConfig, memb
     return method.eval()
 
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -305,7 +311,10 @@ class Checkpoint:
 
 def save_checkpoint(path: Path, method: str, env: str, task: TaskSpec, result: TrainResult) -> None:
     """Write the checkpoint to ``path`` (callers write into a temp folder renamed as a whole)."""
-    torch.save({"format_version": CHECKPOINT_VERSION, "method": method, "env": env, "task": task.__dict__,
+    from icil.nn.device import stage_provenance
+
+    torch.save({"format_version": CHECKPOINT_VERSION, "method": method, "env": env, "task": task.to_dict(),
+                "provenance": stage_provenance(),
                 "members": [m.__dict__ for m in result.members], "failed": result.failed.tolist(),
                 "state_dict": result.state_dict}, path)
 
@@ -320,7 +329,7 @@ def load_checkpoint(path: Path) -> Checkpoint:
         raise ValueError(f"cannot read trained model {path}: {err}") from None
     if not isinstance(raw, dict) or raw.get("format_version") != CHECKPOINT_VERSION:
         raise ValueError(f"trained model {path} is not a version-{CHECKPOINT_VERSION} icil checkpoint")
-    return Checkpoint(raw["method"], raw["env"], TaskSpec(**raw["task"]), [Member(**m) for m in raw["members"]],
+    return Checkpoint(raw["method"], raw["env"], TaskSpec.from_dict(raw["task"]), [Member(**m) for m in raw["members"]],
                       np.asarray(raw["failed"], bool), raw["state_dict"])
 
 

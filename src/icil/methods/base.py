@@ -7,34 +7,67 @@ and calls :meth:`Method.train_step`; evaluation calls :meth:`Method.policy_logit
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from torch import nn
 
-from icil.config import IRMConfig, TrainConfig
+from icil.config import ConfigError, DecoderConfig, EncoderConfig, IRMConfig, NetworkConfig, TrainConfig, parse_section
 from icil.methods.irm import irmv1_objective
 from icil.nn.batched import member_generators
+from icil.nn.factory import MemberNetwork, Shape, is_frame
 from icil.nn.optim import MemberAdam
 
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """What a method needs to know of the task."""
+    """What a method needs to know of the task: the observation shape ([D] vectors or [C, H, W]
+    frames), the number of actions and of training environments, and, for frames, the task's
+    convolutional encoder and decoder (``envs.<env>.encoder`` / ``decoder``)."""
 
-    obs_dim: int
+    obs_shape: tuple[int, ...]
     n_actions: int
     n_envs: int
+    encoder: EncoderConfig | None = None
+    decoder: DecoderConfig | None = None
+    env: str = "task"
+
+    def __post_init__(self) -> None:
+        shape = (self.obs_shape,) if isinstance(self.obs_shape, int) else tuple(int(n) for n in self.obs_shape)
+        object.__setattr__(self, "obs_shape", shape)
+        if self.encoder is not None and not is_frame(shape):
+            raise ConfigError(f"params.yaml key 'envs.{self.env}.encoder': the observations are vectors of "
+                              f"{math.prod(shape)}, not frames; a convolutional encoder needs [C, H, W] frames")
+
+    @property
+    def obs_dim(self) -> int:
+        """Numbers in one observation."""
+        return math.prod(self.obs_shape)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain containers (for checkpoints)."""
+        return {"obs_shape": list(self.obs_shape), "n_actions": self.n_actions, "n_envs": self.n_envs, "env": self.env,
+                "encoder": None if self.encoder is None else dataclasses.asdict(self.encoder),
+                "decoder": None if self.decoder is None else dataclasses.asdict(self.decoder)}
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> "TaskSpec":
+        return cls(tuple(raw["obs_shape"]), raw["n_actions"], raw["n_envs"],
+                   None if raw.get("encoder") is None else parse_section(raw["encoder"], EncoderConfig, "encoder"),
+                   None if raw.get("decoder") is None else parse_section(raw["decoder"], DecoderConfig, "decoder"),
+                   raw.get("env", "task"))
 
 
 @dataclass(frozen=True)
 class Batch:
     """One minibatch per member, stratified over training environments.
 
-    obs: float32 [M, E, b, D]; actions: int64 [M, E, b]; next_obs: float32 [M, E, b, D], or None
-    for a method that does not read it (``Method.uses_next_obs`` False).
+    obs: float32 [M, E, b, *obs_shape]; actions: int64 [M, E, b]; next_obs: float32 [M, E, b, *obs_shape],
+    or None for a method that does not read it (``Method.uses_next_obs`` False).
     """
 
     obs: torch.Tensor
@@ -42,10 +75,11 @@ class Batch:
     next_obs: torch.Tensor | None
 
     def flat(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """The batch with environments merged: [M, E*b, D], [M, E*b], [M, E*b, D] (or None)."""
-        m, e, b, d = self.obs.shape
-        return (self.obs.reshape(m, e * b, d), self.actions.reshape(m, e * b),
-                None if self.next_obs is None else self.next_obs.reshape(m, e * b, d))
+        """The batch with environments merged: [M, E*b, *obs_shape], [M, E*b], [M, E*b, *obs_shape] (or None)."""
+        m, e, b = self.actions.shape
+        shape = self.obs.shape[3:]
+        return (self.obs.reshape(m, e * b, *shape), self.actions.reshape(m, e * b),
+                None if self.next_obs is None else self.next_obs.reshape(m, e * b, *shape))
 
 
 def straight_through_gumbel(logits: torch.Tensor, gumbel: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -59,6 +93,18 @@ def adam(params, lr: float) -> MemberAdam:
     """Adam over member-batched parameters: elementwise, so exactly M independent Adams, and
     bit-identical whichever members share the batch (:class:`icil.nn.optim.MemberAdam`)."""
     return MemberAdam(params, lr)
+
+
+def network_spec(config: Any, train: TrainConfig, role: str) -> NetworkConfig:
+    """``config.networks[role]`` where the method's config names the role, else ``train.network``."""
+    return getattr(config, "networks", {}).get(role, train.network)
+
+
+def networks_field(**defaults: NetworkConfig) -> Any:
+    """The ``networks`` field of a method's config: descriptions by role (:mod:`icil.nn.factory`);
+    a role not listed takes ``train.network``."""
+    return field(default_factory=lambda: {k: dataclasses.replace(v) for k, v in defaults.items()},
+                 metadata={"doc": "network descriptions by role; a role not listed takes train.network"})
 
 
 class Method(nn.Module, ABC):
@@ -86,22 +132,52 @@ class Method(nn.Module, ABC):
     def n_members(self) -> int:
         return len(self.seeds)
 
+    @property
+    def device(self) -> torch.device:
+        """Where the members' parameters are."""
+        return next(self.parameters()).device
+
+    def network(self, role: str, in_shape: Shape, out_shape: Shape, *, copies: int = 1, extra_in: int = 0,
+                generators: list[torch.Generator] | None = None) -> MemberNetwork:
+        """The factory's network for ``role``: the method's ``networks.<role>`` description if it has one,
+        else ``train.network``; the task's encoder / decoder where inputs / outputs are frames."""
+        spec = network_spec(self.config, self.train_cfg, role)
+        return MemberNetwork(in_shape, out_shape, spec, generators or self.generators, copies=copies, extra_in=extra_in,
+                             encoder=self.task.encoder, decoder=self.task.decoder,
+                             encoder_key=f"envs.{self.task.env}.encoder", decoder_key=f"envs.{self.task.env}.decoder")
+
+    def build_optimisers(self) -> list[MemberAdam]:
+        """The method's optimisers over its parameter groups (called once, by :meth:`optimisers`)."""
+        raise NotImplementedError
+
+    def optimisers(self) -> list[MemberAdam]:
+        """The optimisers, built on first use: after the method has moved to its device, since
+        :class:`MemberAdam` holds views of the parameters."""
+        if "_optimisers" not in self.__dict__:
+            self.__dict__["_optimisers"] = self.build_optimisers()
+        return self.__dict__["_optimisers"]
+
     @abstractmethod
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs [M, B, D] -> action logits [M, B, A]."""
+        """obs [M, B, *obs_shape] -> action logits [M, B, A]."""
 
     @abstractmethod
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         """One update of every member. Returns detached per-member metrics [M]; key "loss" is required."""
 
+    def member_draws(self, draw, *args) -> torch.Tensor:
+        """``draw(*args, generator=g)`` for each member's generator (on the CPU, so that draws do not
+        depend on the device), stacked [M, ...] and moved to the members' device."""
+        return torch.stack([draw(*args, generator=g) for g in self.generators]).to(self.device)
+
     def gumbel_noise(self, shape: tuple[int, ...]) -> torch.Tensor:
         """Standard Gumbel noise [M, *shape] from each member's own generator."""
-        u = torch.stack([torch.rand(shape, generator=gen) for gen in self.generators])
+        u = self.member_draws(torch.rand, shape)
         return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
 
     @torch.inference_mode()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        """Greedy actions: obs [M, B, D] -> int64 [M, B]."""
+        """Greedy actions: obs [M, B, *obs_shape] -> int64 [M, B]."""
         return self.policy_logits(obs).argmax(-1)
 
 
@@ -126,10 +202,8 @@ class RiskMethod(Method):
         """Terms outside the per-environment risk (per member [M]); none by default."""
         return {}
 
-    def optimisers(self) -> list[MemberAdam]:
-        if not hasattr(self, "_optimisers"):
-            self._optimisers = [adam(self.parameters(), self.train_cfg.learning_rate)]
-        return self._optimisers
+    def build_optimisers(self) -> list[MemberAdam]:
+        return [adam(self.parameters(), self.train_cfg.learning_rate)]
 
     def risk_objective(self, batch: Batch, iteration: int) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """``sum_e R_e`` (or IRMv1's objective) per member [M], the risks [M, E] and IRM metrics."""

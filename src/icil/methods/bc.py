@@ -8,15 +8,15 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from icil.config import IRMConfig, TrainConfig
-from icil.methods.base import Batch, RiskMethod, TaskSpec
-from icil.nn import fused
-from icil.nn.batched import BatchedMLP
+from icil.config import IRMConfig, NetworkConfig, TrainConfig
+from icil.methods.base import Batch, RiskMethod, TaskSpec, networks_field
 
 
 @dataclass
 class BCConfig:
-    """BC has no knobs of its own: the policy network and optimiser are in `train`."""
+    """BC's networks (role ``policy``); the optimiser is in `train`."""
+
+    networks: dict[str, NetworkConfig] = networks_field()
 
 
 class BC(RiskMethod):
@@ -28,17 +28,16 @@ class BC(RiskMethod):
     def __init__(self, task: TaskSpec, train: TrainConfig, config: Any, seeds: list[int],
                  irm: IRMConfig | None = None):
         super().__init__(task, train, config, seeds, irm)
-        self.policy = BatchedMLP(task.obs_dim, task.n_actions, train.hidden, train.activation, self.generators)
+        self.policy = self.network("policy", task.obs_shape, (task.n_actions,))
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.policy(obs)
 
     def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
-        m, e, b, d = batch.obs.shape
-        logits = self.policy(batch.obs.reshape(m, e * b, d)).reshape(m, e, b, -1)
-        flat, actions = logits.reshape(-1, logits.shape[-1]), batch.actions.reshape(-1)
-        if logit_scale is None:
-            ce = fused.cross_entropy(flat, actions)
-        else:  # IRMv1 differentiates the risk twice: torch's op (see fused.cross_entropy)
-            ce = F.cross_entropy((logits * logit_scale).reshape(flat.shape), actions, reduction="none")
+        m, e, b = batch.actions.shape
+        obs, actions, _ = batch.flat()
+        logits = self.policy(obs).reshape(m, e, b, -1)
+        if logit_scale is not None:
+            logits = logits * logit_scale
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
         return ce.reshape(m, e, b).mean(-1)

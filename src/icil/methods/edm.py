@@ -18,9 +18,8 @@ from dataclasses import dataclass
 
 import torch
 
-from icil.config import IRMConfig, TrainConfig, bounded
-from icil.methods.base import Batch, RiskMethod, TaskSpec
-from icil.nn.batched import BatchedMLP
+from icil.config import IRMConfig, NetworkConfig, TrainConfig, bounded
+from icil.methods.base import Batch, RiskMethod, TaskSpec, networks_field
 
 
 @dataclass
@@ -33,10 +32,11 @@ class EDMConfig:
     sgld_noise: float = bounded(0.01, ge=0.0, doc="sigma")
     sgld_reinit: float = bounded(0.05, ge=0.0, le=1.0, doc="delta: probability a start is redrawn from U(-1, 1)")
     negatives_per_env: int = bounded(32, ge=1, doc="SGLD samples per training environment and iteration")
+    networks: dict[str, NetworkConfig] = networks_field()
 
 
 class EDM(RiskMethod):
-    """R_e = CE_e + L_rho_e + L_rho_e^2 (module doc); ``sgld_buffer`` [M, kappa, D] holds the persistent
+    """R_e = CE_e + L_rho_e + L_rho_e^2 (module doc); ``sgld_buffer`` [M, kappa, *obs_shape] holds the persistent
     samples (training state only: not saved with the weights)."""
 
     name = "edm"
@@ -45,8 +45,8 @@ class EDM(RiskMethod):
     def __init__(self, task: TaskSpec, train: TrainConfig, config: EDMConfig, seeds: list[int],
                  irm: IRMConfig | None = None):
         super().__init__(task, train, config, seeds, irm)
-        self.policy = BatchedMLP(task.obs_dim, task.n_actions, train.hidden, train.activation, self.generators)
-        buffer = torch.stack([self._uniform((config.sgld_buffer_size, task.obs_dim), g) for g in self.generators])
+        self.policy = self.network("policy", task.obs_shape, (task.n_actions,))
+        buffer = torch.stack([self._uniform((config.sgld_buffer_size, *task.obs_shape), g) for g in self.generators])
         self.register_buffer("sgld_buffer", buffer, persistent=False)
         self._negatives: torch.Tensor | None = None
 
@@ -58,28 +58,29 @@ class EDM(RiskMethod):
         return self.policy(obs)
 
     def sample_negatives(self) -> torch.Tensor:
-        """One persistent-SGLD round for every member: returns detached samples [M, E*n, D]
+        """One persistent-SGLD round for every member: returns detached samples [M, E*n, *obs_shape]
         (n = ``negatives_per_env``) and writes them back into each member's buffer."""
         cfg = self.config
-        n, d, kappa = cfg.negatives_per_env * self.task.n_envs, self.task.obs_dim, cfg.sgld_buffer_size
+        n, shape, kappa = cfg.negatives_per_env * self.task.n_envs, self.task.obs_shape, cfg.sgld_buffer_size
         index, reinit, fresh, noise = [], [], [], []
         for g in self.generators:
             index.append(torch.randint(0, kappa, (n,), generator=g))
-            reinit.append(torch.rand(n, 1, generator=g) < cfg.sgld_reinit)
-            fresh.append(self._uniform((n, d), g))
-            noise.append(torch.randn(cfg.sgld_steps, n, d, generator=g))
-        index_t = torch.stack(index)  # [M, n]
-        flat_index = (index_t + kappa * torch.arange(self.n_members).unsqueeze(1)).reshape(-1)
-        flat_buffer = self.sgld_buffer.view(-1, d)
-        starts = flat_buffer.index_select(0, flat_index).reshape(self.n_members, n, d)
-        x = torch.where(torch.stack(reinit), torch.stack(fresh), starts)
-        steps = torch.stack(noise, 1) * cfg.sgld_noise  # [L, M, n, D]
+            reinit.append(torch.rand(n, *[1] * len(shape), generator=g) < cfg.sgld_reinit)
+            fresh.append(self._uniform((n, *shape), g))
+            noise.append(torch.randn(cfg.sgld_steps, n, *shape, generator=g))
+        device = self.device
+        index_t = torch.stack(index).to(device)  # [M, n]
+        flat_index = (index_t + kappa * torch.arange(self.n_members, device=device).unsqueeze(1)).reshape(-1)
+        flat_buffer = self.sgld_buffer.view(-1, *shape)
+        starts = flat_buffer.index_select(0, flat_index).reshape(self.n_members, n, *shape)
+        x = torch.where(torch.stack(reinit).to(device), torch.stack(fresh).to(device), starts)
+        steps = torch.stack(noise, 1).to(device) * cfg.sgld_noise  # [L, M, n, *obs_shape]
         for step in steps:
             x = x.detach().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.policy(x).logsumexp(-1).sum(), x)
             x = x + cfg.sgld_step_size * grad + step
         x = x.detach()
-        flat_buffer.index_copy_(0, flat_index, x.reshape(-1, d))
+        flat_buffer.index_copy_(0, flat_index, x.reshape(-1, *shape))
         return x
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
@@ -92,9 +93,10 @@ class EDM(RiskMethod):
     def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
         if self._negatives is None:
             raise RuntimeError("EDM's risks need this iteration's SGLD samples (call train_step)")
-        m, e, b, d = batch.obs.shape
+        m, e, b = batch.actions.shape
+        shape = batch.obs.shape[3:]
         n = self.config.negatives_per_env
-        both = torch.cat([batch.obs, self._negatives.reshape(m, e, n, d)], 2).reshape(m, e * (b + n), d)
+        both = torch.cat([batch.obs, self._negatives.reshape(m, e, n, *shape)], 2).reshape(m, e * (b + n), *shape)
         f = self.policy(both).reshape(m, e, b + n, -1)
         if logit_scale is not None:
             f = f * logit_scale

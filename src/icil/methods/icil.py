@@ -1,6 +1,6 @@
 """Invariant Causal Imitation Learning (appendix C, Algorithm 2), on the member axis.
 
-Networks (each 2 hidden layers of ``train.hidden`` with ELU): causal encoder phi, one noise
+Networks (by role, from the factory; the appendix's 2x64 ELU by default): causal encoder phi, one noise
 encoder mu_e and one noise dynamics model g_eta_e per training environment (each family held as
 one network with E copies per member, so the E environments' networks run as one), causal dynamics g_s,
 decoder psi(next causal latent, next noise latent) -> next observation, environment classifier
@@ -16,16 +16,16 @@ Gumbel-softmax action.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from icil.config import TrainConfig, bounded
-from icil.methods.base import Batch, Method, TaskSpec, adam, straight_through_gumbel
-from icil.nn import fused
-from icil.nn.batched import BatchedMLP
+from icil.config import NetworkConfig, TrainConfig, bounded
+from icil.methods.base import Batch, Method, TaskSpec, adam, networks_field, straight_through_gumbel
+from icil.nn.optim import MemberAdam
 
 ROUTES: dict[str, tuple[str, ...]] = {
     "inv": ("phi",),
@@ -52,6 +52,7 @@ class ICILConfig:
     gumbel_temperature: float = bounded(1.0, gt=0.0)
     mine_learning_rate: float = bounded(1e-4, gt=0.0, doc="T's Adam learning rate (released code: 1e-4)")
     released_code: bool = bounded(False, doc="released code: MI and energy terms without gradient, phi and pi stepped twice")
+    networks: dict[str, NetworkConfig] = networks_field()
 
 
 class ICIL(Method):
@@ -62,32 +63,29 @@ class ICIL(Method):
 
     def __init__(self, task: TaskSpec, train: TrainConfig, config: ICILConfig, seeds: list[int]):
         super().__init__(task, train, config, seeds)
-        d, a, r, e, h, act = task.obs_dim, task.n_actions, config.rep_size, task.n_envs, train.hidden, train.activation
-        g = self.generators
-
-        def mlp(i: int, o: int, copies: int = 1) -> BatchedMLP:
-            return BatchedMLP(i, o, h, act, g, copies)
-
-        self.phi = mlp(d, r)
-        self.mu = mlp(d, r, copies=e)  # mu_e is copy e: obs of environment e [M*E, b, D] -> [M*E, b, R]
-        self.g_eta = mlp(r + a, r, copies=e)
-        self.g_s = mlp(r + a, r)
-        self.psi = mlp(2 * r, d)
-        self.c_s = mlp(r, e)
-        self.mine = mlp(2 * r, 1)
-        self.policy = mlp(r, a)
+        obs, a, r, e = task.obs_shape, task.n_actions, config.rep_size, task.n_envs
+        self.phi = self.network("phi", obs, (r,))
+        self.mu = self.network("mu", obs, (r,), copies=e)  # mu_e is copy e: obs of environment e [M*E, b, ...] -> [M*E, b, R]
+        self.g_eta = self.network("g_eta", (r + a,), (r,), copies=e)
+        self.g_s = self.network("g_s", (r + a,), (r,))
+        self.psi = self.network("psi", (2 * r,), obs)
+        self.c_s = self.network("c_s", (r,), (e,))
+        self.mine = self.network("mine", (2 * r,), (1,))
+        self.policy = self.network("policy", (r,), (a,))
         object.__setattr__(self, "energy_model", None)  # frozen and external: not in the state dict
         groups = self.groups()
-        rep = [p for k in ("phi", "g_s", "psi", "mu", "g_eta") for p in groups[k]]
-        lr = train.learning_rate
-        if config.released_code:
-            self.optimisers = [adam(rep + groups["policy"], lr), adam(groups["phi"] + groups["policy"], lr)]
-        else:
-            self.optimisers = [adam(rep + groups["policy"], lr)]
-        self.optimisers += [adam(groups["c_s"], lr), adam(groups["mine"], config.mine_learning_rate)]
         # The two backward passes of compute_gradients: their parameters, fixed once built.
         self.first_pass = [p for k in ("phi", "g_s", "psi", "mu", "g_eta", "policy") for p in groups[k]]
         self.second_pass = groups["c_s"] + groups["mine"] + groups["policy"]
+
+    def build_optimisers(self) -> list[MemberAdam]:
+        groups, cfg, lr = self.groups(), self.config, self.train_cfg.learning_rate
+        rep = [p for k in ("phi", "g_s", "psi", "mu", "g_eta") for p in groups[k]]
+        if cfg.released_code:
+            optimisers = [adam(rep + groups["policy"], lr), adam(groups["phi"] + groups["policy"], lr)]
+        else:
+            optimisers = [adam(rep + groups["policy"], lr)]
+        return optimisers + [adam(groups["c_s"], lr), adam(groups["mine"], cfg.mine_learning_rate)]
 
     def groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameter groups by the names used in :data:`ROUTES`."""
@@ -104,7 +102,7 @@ class ICIL(Method):
         return self.policy(self.phi(obs))
 
     def _permutation(self, n: int) -> torch.Tensor:
-        return torch.stack([torch.randperm(n, generator=gen) for gen in self.generators])
+        return self.member_draws(torch.randperm, n)
 
     def _next_obs(self, s: torch.Tensor, eta: torch.Tensor, onehot: torch.Tensor) -> torch.Tensor:
         """psi(g_s(s, a), g_eta_e(eta_e, a)): s, eta [M, E*b, R] (environment blocks), onehot [M, E*b, A]."""
@@ -119,7 +117,7 @@ class ICIL(Method):
         shuffled = torch.gather(eta, 1, perm.unsqueeze(-1).expand_as(eta))
         pairs = torch.cat([torch.cat([s, eta], -1), torch.cat([s, shuffled], -1)], 1)  # one pass for both
         joint, marginal = self.mine(pairs).squeeze(-1).split(s.shape[1], 1)
-        return joint.mean(1) - (torch.logsumexp(marginal, 1) - torch.log(torch.tensor(float(marginal.shape[1]))))
+        return joint.mean(1) - (torch.logsumexp(marginal, 1) - math.log(marginal.shape[1]))
 
     def loss_terms(self, batch: Batch) -> dict[str, torch.Tensor]:
         """Every loss of one iteration, per member [M]: Algorithm 2's five terms, the environment
@@ -127,20 +125,20 @@ class ICIL(Method):
         if self.energy_model is None:
             raise RuntimeError("ICIL needs the energy model of the expert observations (stage `ebm`)")
         cfg = self.config
-        m, e, b, d = batch.obs.shape
+        m, e, b = batch.actions.shape
         obs, actions, next_obs = batch.flat()
         s = self.phi(obs)
-        eta = self.mu(batch.obs.reshape(m * e, b, d)).reshape(m, e * b, -1)  # [M, E*b, R]
+        eta = self.mu(batch.obs.reshape(m * e, b, *batch.obs.shape[3:])).reshape(m, e * b, -1)  # [M, E*b, R]
         env_logits = self.c_s(s)
         log_probs = env_logits - env_logits.logsumexp(-1, keepdim=True)
         neg_entropy = (log_probs.exp() * log_probs).sum(-1).mean(1)
-        env_ids = torch.arange(e).repeat_interleave(b).expand(m, -1)
+        env_ids = torch.arange(e, device=obs.device).repeat_interleave(b).expand(m, -1)
         classifier = -log_probs.gather(-1, env_ids.unsqueeze(-1)).squeeze(-1)  # its cross entropy
         onehot = F.one_hot(actions, self.task.n_actions).float()
-        dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).sum(-1).mean(1)
+        dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).reshape(m, e * b, -1).sum(-1).mean(1)
         mi = self._mi(s, eta, self._permutation(e * b))
         logits = self.policy(s)
-        ce = fused.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1))
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
         with torch.set_grad_enabled(not cfg.released_code):
             sampled = straight_through_gumbel(logits, self.gumbel_noise(tuple(logits.shape[1:])), cfg.gumbel_temperature)
             energy = self.energy_model(self._next_obs(s, eta, sampled)).mean(1)
@@ -149,7 +147,7 @@ class ICIL(Method):
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         metrics = self.compute_gradients(batch)
-        for opt in self.optimisers:
+        for opt in self.optimisers():
             opt.step()
         return metrics
 

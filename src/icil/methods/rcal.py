@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
-from icil.config import bounded
-from icil.methods.base import Batch
+from icil.config import NetworkConfig, bounded
+from icil.methods.base import Batch, networks_field
 from icil.methods.bc import BC
 
 
@@ -23,6 +23,7 @@ class RCALConfig:
 
     sparsity_weight: float = bounded(0.01, ge=0.0, doc="coefficient of the L1 penalty on the implied rewards")
     discount: float = bounded(0.99, ge=0.0, le=1.0, doc="gamma of the implied rewards")
+    networks: dict[str, NetworkConfig] = networks_field()
 
 
 class RCAL(BC):
@@ -33,8 +34,8 @@ class RCAL(BC):
     uses_next_obs = True
 
     def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
-        m, e, b, d = batch.obs.shape
-        both = torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, d)
+        m, e, b = batch.actions.shape
+        both = torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, *batch.obs.shape[3:])
         q_both = self.policy(both).reshape(m, e, 2 * b, -1)
         if logit_scale is not None:
             q_both = q_both * logit_scale

@@ -1,6 +1,6 @@
 """ValueDICE (Kostrikov et al. 2020; appendix E.2), strictly offline, for discrete actions.
 
-Networks (``train.hidden`` wide, ``activation`` = ReLU as the appendix states): the actor, whose
+Networks (roles ``actor`` and ``nu``, 2x64 ReLU as the appendix states): the actor, whose
 logits give actions by straight-through Gumbel-softmax, and nu(s, onehot(a)) -> R. On an expert
 batch (s, a, s') of environment e, with the batch's own states as initial states s0 = s, policy
 actions a0 ~ pi(s) and a' ~ pi(s'):
@@ -26,9 +26,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from icil.config import IRMConfig, TrainConfig, bounded
-from icil.methods.base import Batch, RiskMethod, TaskSpec, adam, straight_through_gumbel
-from icil.nn.batched import BatchedLinear, BatchedMLP
+from icil.config import IRMConfig, NetworkConfig, TrainConfig, bounded
+from icil.methods.base import Batch, RiskMethod, TaskSpec, adam, networks_field, straight_through_gumbel
+from icil.nn.batched import BatchedLinear
 from icil.nn.optim import MemberAdam
 
 
@@ -42,7 +42,8 @@ class ValueDICEConfig:
     nu_grad_penalty: float = bounded(10.0, ge=0.0, doc="weight of nu's gradient penalty (reference code: 10)")
     orthogonal_reg: float = bounded(1e-4, ge=0.0, doc="actor's orthogonal regularisation (reference code: 1e-4)")
     gumbel_temperature: float = bounded(1.0, gt=0.0)
-    activation: str = bounded("relu", choices=("elu", "relu", "tanh"), doc="actor and nu (appendix: ReLU)")
+    networks: dict[str, NetworkConfig] = networks_field(actor=NetworkConfig(activation="relu"),
+                                                        nu=NetworkConfig(activation="relu"))
 
 
 class ValueDICE(RiskMethod):
@@ -53,17 +54,15 @@ class ValueDICE(RiskMethod):
     def __init__(self, task: TaskSpec, train: TrainConfig, config: ValueDICEConfig, seeds: list[int],
                  irm: IRMConfig | None = None):
         super().__init__(task, train, config, seeds, irm)
-        d, a = task.obs_dim, task.n_actions
-        self.actor = BatchedMLP(d, a, train.hidden, config.activation, self.generators)
-        self.nu = BatchedMLP(d + a, 1, train.hidden, config.activation, self.generators)
+        a = task.n_actions
+        self.actor = self.network("actor", task.obs_shape, (a,))
+        self.nu = self.network("nu", task.obs_shape, (1,), extra_in=a)
         self._gumbel_noise: torch.Tensor | None = None
-        self._penalty_points: torch.Tensor | None = None
+        self._penalty_points: tuple[torch.Tensor, ...] | None = None
 
-    def optimisers(self) -> list[MemberAdam]:
-        if not hasattr(self, "_optimisers"):
-            self._optimisers = [adam(self.actor.parameters(), self.config.actor_learning_rate),
-                                adam(self.nu.parameters(), self.config.nu_learning_rate)]
-        return self._optimisers
+    def build_optimisers(self) -> list[MemberAdam]:
+        return [adam(self.actor.parameters(), self.config.actor_learning_rate),
+                adam(self.nu.parameters(), self.config.nu_learning_rate)]
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
@@ -77,43 +76,47 @@ class ValueDICE(RiskMethod):
         if self._gumbel_noise is None:
             raise RuntimeError("ValueDICE's risks need this iteration's Gumbel noise (call train_step)")
         gamma = self.config.discount
-        m, e, b, d = batch.obs.shape
-        logits = self.actor(torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, d)).reshape(m, e, 2 * b, -1)
+        m, e, b = batch.actions.shape
+        shape = batch.obs.shape[3:]
+        logits = self.actor(torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, *shape)).reshape(m, e, 2 * b, -1)
         if logit_scale is not None:
             logits = logits * logit_scale
         policy_actions = self.sample_actions(logits, self._gumbel_noise)
         a0, a_next = policy_actions[:, :, :b], policy_actions[:, :, b:]
-        expert = torch.cat([batch.obs, F.one_hot(batch.actions, self.task.n_actions).to(batch.obs.dtype)], -1)
-        initial = torch.cat([batch.obs, a0], -1)
-        following = torch.cat([batch.next_obs, a_next], -1)
-        nu = self.nu(torch.cat([expert, following, initial], 2).reshape(m, 3 * e * b, -1)).reshape(m, e, 3 * b)
+        expert_actions = F.one_hot(batch.actions, self.task.n_actions).to(batch.obs.dtype)
+        states = torch.cat([batch.obs, batch.next_obs, batch.obs], 2)  # expert, following, initial pairs
+        actions = torch.cat([expert_actions, a_next, a0], 2)
+        nu = self.nu(states.reshape(m, 3 * e * b, *shape), actions.reshape(m, 3 * e * b, -1)).reshape(m, e, 3 * b)
         nu_expert, nu_next, nu_initial = nu[:, :, :b], nu[:, :, b:2 * b], nu[:, :, 2 * b:]
         diff = nu_expert - gamma * nu_next
         log_mean_exp = torch.logsumexp(diff, -1) - math.log(b)
         objective = log_mean_exp - (1.0 - gamma) * nu_initial.mean(-1)
-        self._penalty_points = torch.cat([expert, initial, following], 2).detach()
+        self._penalty_points = (batch.obs.detach(), batch.next_obs.detach(), expert_actions, a0.detach(), a_next.detach())
         return -objective
 
     def gradient_penalty(self) -> torch.Tensor:
-        """Per member [M]: mean (||grad_x nu(x)|| - 1)^2 at interpolations of the expert and policy
-        pairs and at the policy's next pairs (points kept by the last ``env_risks``)."""
-        points = self._penalty_points
-        m, e, n3, k = points.shape
-        b = n3 // 3
-        expert, initial, following = points[:, :, :b], points[:, :, b:2 * b], points[:, :, 2 * b:]
-        alpha = torch.stack([torch.rand(e, b, 1, generator=g) for g in self.generators])
-        mixed = torch.cat([alpha * expert + (1.0 - alpha) * initial, following], 2).reshape(m, 2 * e * b, k)
-        mixed.requires_grad_(True)
-        (grad,) = torch.autograd.grad(self.nu(mixed).sum(), mixed, create_graph=True)
-        return (grad.norm(dim=-1) - 1.0).pow(2).mean(-1)
+        """Per member [M]: mean (||grad nu(s, a)|| - 1)^2, the gradient with respect to both the state and
+        the action, at interpolations of the expert and policy pairs (s, a) and (s, a0) and at the
+        policy's next pairs (s', a') (points kept by the last ``env_risks``)."""
+        obs, next_obs, expert, a0, a_next = self._penalty_points
+        m, e, b = expert.shape[:3]
+        shape = obs.shape[3:]
+        alpha = self.member_draws(torch.rand, (e, b, 1))
+        mixed_actions = torch.cat([alpha * expert + (1.0 - alpha) * a0, a_next], 2).reshape(m, 2 * e * b, -1)
+        states = torch.cat([obs, next_obs], 2).reshape(m, 2 * e * b, *shape)  # interpolated states equal s
+        states.requires_grad_(True)
+        mixed_actions.requires_grad_(True)
+        grad_s, grad_a = torch.autograd.grad(self.nu(states, mixed_actions).sum(), [states, mixed_actions], create_graph=True)
+        sq = grad_s.pow(2).reshape(m, 2 * e * b, -1).sum(-1) + grad_a.pow(2).sum(-1)
+        return (sq.sqrt() - 1.0).pow(2).mean(-1)
 
     def orthogonality(self) -> torch.Tensor:
         """Per member [M]: sum over the actor's layers of ||W^T W * (1 - I)||_F^2."""
-        total = torch.zeros(self.n_members)
+        total = torch.zeros(self.n_members, device=self.device)
         for layer in self.actor.modules():
             if isinstance(layer, BatchedLinear):
                 gram = layer.weight.transpose(1, 2) @ layer.weight  # [M, out, out]
-                off_diagonal = gram * (1.0 - torch.eye(gram.shape[-1]))
+                off_diagonal = gram * (1.0 - torch.eye(gram.shape[-1], device=gram.device))
                 total = total + off_diagonal.pow(2).sum((1, 2))
         return total
 
@@ -129,13 +132,13 @@ class ValueDICE(RiskMethod):
         finally:
             self._gumbel_noise = None
             self._penalty_points = None
-        self._apply(actor_loss, nu_loss)
+        self._step_both(actor_loss, nu_loss)
         metrics.update({f"risk_env{i}": risks[:, i].detach() for i in range(e)})
         metrics.update({"nu_loss": nu_loss.detach(), "grad_penalty": gp.detach(), "orthogonality": orthogonality.detach(),
                         "loss": actor_loss.detach()})
         return metrics
 
-    def _apply(self, actor_loss: torch.Tensor, nu_loss: torch.Tensor) -> None:
+    def _step_both(self, actor_loss: torch.Tensor, nu_loss: torch.Tensor) -> None:
         """Set the actor's gradient from ``actor_loss`` and nu's from ``nu_loss`` (both [M]); step both."""
         groups: list[tuple[nn.Module, torch.Tensor]] = [(self.actor, actor_loss), (self.nu, nu_loss)]
         params = [list(net.parameters()) for net, _ in groups]
