@@ -78,13 +78,13 @@ stages:
       - src/icil/data/demos.py
       - data/demos/${item.env}.npz
       - runs/ebm/${item.env}
-    params: &train_params
-      - envs.${item.env}
+    params:
       - grid.n_traj
       - grid.repetitions
       - grid.seed
       - train
       - methods.${item.method}
+      - envs.${item.env}
     outs:
       - runs/train/${item.env}/${item.method}
 
@@ -133,7 +133,13 @@ stages:
       - src/icil/data/demos.py
       - data/demos/${studies.ablation_env}.npz
       - runs/ebm/${studies.ablation_env}
-    params: *train_params
+    params:
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+      - train
+      - methods.${item.method}
+      - envs.${studies.ablation_env}
     outs:
       - runs/train/${studies.ablation_env}/${item.method}
 
@@ -225,7 +231,13 @@ stages:
       - src/icil/data/demos.py
       - runs/noise/${item.n_noise}/demos.npz
       - runs/noise/${item.n_noise}/ebm
-    params: *train_params
+    params:
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+      - train
+      - methods.${item.method}
+      - envs.${studies.noise_env}
     outs:
       - runs/noise/${item.n_noise}/train/${item.method}
 

@@ -20,7 +20,8 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import TypeVar
 
-from icil.config import MimicSyntheticConfig, load_params
+from icil.config import MimicSyntheticConfig
+from icil.params import load_params
 from icil.mimic.synthetic import MARKER, generate
 
 MIN_CHART_ROWS = 5_000_000

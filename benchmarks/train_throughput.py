@@ -36,6 +36,7 @@ from icil.config import EBMConfig, TrainConfig
 from icil.ebm import EnergyModel, save_energy
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
+from icil.nn import accel
 from icil.methods.registry import method_schema, registered_methods
 from icil.seeding import member_seed
 from icil.training import Member, TrainJob, train_members, train_parallel
@@ -224,6 +225,18 @@ def _bench_icil(demos_path: Path, energy_path: Path, task: TaskSpec, members: li
     print(f"icil_fraction_of_gemm_peak: {flops * rate / peak:.3f}")
 
 
+def _bench_cuda(method: str, demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member],
+                iterations: int) -> None:
+    """All members batched on the GPU (the paper's CartPole slice); prints member-iterations per second."""
+    job = dataclasses.replace(_job(method, demos_path, energy_path, task, members, iterations), device="cuda")
+    train_members(dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=5)))  # warm-up
+    torch.cuda.synchronize()
+    loop, setup, _ = _loop_seconds(job, iterations)
+    print(f"[{method}] cuda ({torch.cuda.get_device_name(0)}): {len(members)} members x {iterations} iterations "
+          f"in {loop:.2f} s (setup {setup:.2f} s excluded)")
+    print(f"cuda_member_iterations_per_s[{method}]: {len(members) * iterations / loop:.0f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=2000, help="training iterations per member (>= 2)")
@@ -235,6 +248,10 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=registered_methods(), choices=registered_methods())
     parser.add_argument("--icil-iterations", type=int, default=1000, help="iterations of the whole-machine ICIL run")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes of the ICIL run")
+    parser.add_argument("--operators", choices=accel.MODES, default="auto",
+                        help="our CPU operators or torch's (as runtime.operators; ICIL_OPERATORS overrides)")
+    parser.add_argument("--cuda-iterations", type=int, default=500,
+                        help="iterations of the CUDA throughput runs (where torch sees a GPU)")
     args = parser.parse_args()
     if args.iterations < 2:
         parser.error("--iterations must be >= 2 (one iteration is the setup measurement)")
@@ -244,9 +261,12 @@ def main() -> None:
     if args.rounds < 1:
         parser.error("--rounds must be >= 1")
 
+    accel.configure(os.environ.get(accel.ENV_VAR) or args.operators)
     print(f"machine: python {platform.python_version()}, torch {torch.__version__}, "
           f"torch threads {torch.get_num_threads()}, cpu count {os.cpu_count()}, {platform.machine()} "
           f"(the engine flushes denormals on both sides)")
+    print(f"cpu_capability: {torch.backends.cpu.get_cpu_capability()}")
+    print(f"operators: {accel.choice()} ({accel.reason()}; both sides of every ratio run the same operators)")
     members = [Member(n, r, member_seed(ROOT_SEED, ENV, n, r)) for n in N_TRAJ for r in range(REPETITIONS)]
     with tempfile.TemporaryDirectory() as tmp:
         demos_path = Path(tmp) / "demos.npz"
@@ -257,13 +277,16 @@ def main() -> None:
               f"{time.perf_counter() - start:.1f} s (not timed below)")
         task = TaskSpec(demos.obs_dim, task_info("CartPole-v1").n_actions, demos.n_envs)
         energy_path = Path(tmp) / "energy.pt"  # untrained: timing only
-        energy = EnergyModel(demos.obs_dim, EBMConfig(), [m.seed for m in members])
+        energy = EnergyModel(demos.obs_dim, EBMConfig(), [m.seed for m in members])  # on the CPU; jobs move it
         save_energy(energy_path, ENV, members, EBMConfig(), demos.obs_dim, energy.state_dict())
         if "icil" in args.methods:
             _bench_icil(demos_path, energy_path, task, members, args.icil_iterations, args.workers)
         speedups = {m: _bench(m, demos_path, energy_path, task, members, args.iterations, args.sequential_sample,
                               args.rounds)
                     for m in args.methods}
+        if torch.cuda.is_available():
+            for method in ("bc", "icil"):
+                _bench_cuda(method, demos_path, energy_path, task, members, args.cuda_iterations)
     if "bc" in speedups:
         print(f"speedup_vs_sequential: {speedups['bc']:.2f}")
 

@@ -32,7 +32,7 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm": cfg, "n_members": len(members)}))
         fit = fit_parallel(data, counts, cfg, [m.seed for m in members], params.runtime.n_workers(),
-                           params.runtime.progress, args.env)
+                           params.runtime.progress, args.env, params.runtime.device)
         history, diag = fit.history, fit.diagnostics
         summary = {k: float(np.mean(v)) for k, v in diag.items()}
         with atomic_dir(Path(args.out)) as tmp:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +11,7 @@ import pandas as pd
 from icil.envs import spurious
 from icil.evaluation import EvalEnv, EvalJob, run_eval_job, scaled_return
 from icil.seeding import derive_seed, episode_seeds, held_out_env_seed
+from icil.parallel import map_in_processes
 from icil.stage import (
     atomic_write_text,
     expert_files,
@@ -64,14 +63,9 @@ def main() -> None:
                                 select_state(ckpt.state_dict, chunk), gym_id, envs, seeds, spec,
                                 str(model_file), str(vecnorm) if vecnorm else None,
                                 derive_seed(root, args.env, "eval-state-noise", split, start),
-                                params.runtime.torch_threads, params.runtime.progress))
+                                params.runtime.torch_threads, params.runtime.progress, params.runtime.device))
             keys.append((split, chunk))
-    workers = min(params.runtime.n_workers(), len(jobs))
-    if workers > 1:
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            results = list(pool.map(run_eval_job, jobs))
-    else:
-        results = [run_eval_job(j) for j in jobs]
+    results = map_in_processes(run_eval_job, jobs, params.runtime.n_workers())
 
     rows = []
     for (split, chunk), res in zip(keys, results):

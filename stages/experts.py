@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from icil.config import Params
+from icil.params import Params
 from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, train_expert
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
 from icil.table3 import table3_row

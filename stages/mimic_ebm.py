@@ -28,7 +28,7 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm_mimic": cfg, "n_members": len(group)}))
         fit = fit_parallel(data, counts, cfg, [m.seed for m in group], params.runtime.n_workers(),
-                           params.runtime.progress, ENV)
+                           params.runtime.progress, ENV, params.runtime.device)
         summary = {k: float(np.mean(v)) for k, v in fit.diagnostics.items()}
         with atomic_dir(Path(args.out)) as tmp:
             save_energy(tmp / "model.pt", ENV, group, cfg, demos.obs_dim, fit.state_dict)

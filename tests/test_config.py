@@ -10,7 +10,8 @@ import pytest
 import yaml
 from conftest import REPO
 
-from icil.config import ConfigError, load_params
+from icil.config import ConfigError
+from icil.params import load_params
 
 
 def write_params(tmp_path: Path, edit) -> Path:

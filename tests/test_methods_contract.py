@@ -46,7 +46,7 @@ MEMBERS = TEST_MEMBERS[:4]
 @pytest.mark.parametrize("name", ALL_METHODS)
 def test_members_do_not_depend_on_their_batch(name: str, cartpole_demos: Path, cartpole_energy: Path) -> None:
     """Bit for bit: members 0 and 3 trained among four equal the same members trained as a pair in
-    the other order (groups of one are never formed, see icil.nn.groups)."""
+    the other order (groups of one are never formed, see icil.parallel)."""
     together = train_members(job(name, cartpole_demos, MEMBERS, cartpole_energy))
     pair = train_members(job(name, cartpole_demos, [MEMBERS[3], MEMBERS[0]], cartpole_energy))
     for position, in_pair in ((0, 1), (3, 0)):

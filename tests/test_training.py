@@ -14,7 +14,7 @@ from icil.data import demos as demo_io
 from icil.methods.base import TaskSpec
 from icil.methods.bc import BCConfig
 from icil.methods.registry import method_schema, registered_methods
-from icil.nn.groups import member_groups
+from icil.parallel import member_groups
 from icil.training import (
     Member,
     MemberData,
@@ -72,7 +72,7 @@ def test_gathering_ahead_gives_each_iterations_own_rows(cartpole_demos: Path, mo
                                                         gather_bytes: int, ahead: int) -> None:
     """Batches gathered several iterations ahead (or one at a time) are the rows of each
     iteration's own indices, across index refills."""
-    import icil.training as training
+    import icil.data.members as training
 
     monkeypatch.setattr(training, "GATHER_BYTES", gather_bytes)
     demos = demo_io.load(cartpole_demos)
@@ -127,7 +127,7 @@ def test_split_members_keeps_order() -> None:
 
 
 def test_no_worker_gets_a_single_member() -> None:
-    """bmm over one matrix rounds differently (icil.nn.groups): groups of one are never formed."""
+    """bmm over one matrix rounds differently (icil.parallel): groups of one are never formed."""
     assert [len(g) for g in member_groups(5, 4)] == [3, 2]
     assert [len(g) for g in member_groups(50, 64)] == [2] * 25
     assert [len(g) for g in member_groups(3, 2)] == [3]

@@ -24,12 +24,12 @@ import torch
 from icil.config import EBMConfig, EncoderConfig, parse_section
 from icil.nn.batched import member_generators
 from icil.nn.factory import MemberNetwork
-from icil.nn.groups import member_groups
+from icil.parallel import map_in_processes, member_groups
 from icil.nn.optim import MemberAdam
 from icil.seeding import derive_seed
 
 if TYPE_CHECKING:
-    from icil.training import MemberData
+    from icil.data.members import MemberData
 
 
 class EnergyModel(torch.nn.Module):
@@ -85,24 +85,28 @@ class PCDTrainer:
     data: float32 [M, Nmax, D] with counts [M] valid rows per member (its pooled demonstrations).
     """
 
-    def __init__(self, data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int]):
+    def __init__(self, data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int],
+                 device: str = "cpu"):
         self.cfg = cfg
+        self.device = torch.device(device)
+        data = data.to(self.device)
         self.seeds = list(seeds)
         self.data = data
         self.counts = counts
         m, _, d = data.shape
-        self.model = EnergyModel(d, cfg, seeds)
+        self.model = EnergyModel(d, cfg, seeds).to(self.device)
         if cfg.scaling == "standardise":
-            mask = (torch.arange(data.shape[1]).reshape(1, -1) < counts.reshape(-1, 1)).unsqueeze(-1)
-            n = counts.reshape(-1, 1, 1).float()
+            on_device = counts.to(self.device)
+            mask = (torch.arange(data.shape[1], device=self.device).reshape(1, -1) < on_device.reshape(-1, 1)).unsqueeze(-1)
+            n = on_device.reshape(-1, 1, 1).float()
             mean = (data * mask).sum(1, keepdim=True) / n
             var = (((data - mean) * mask) ** 2).sum(1, keepdim=True) / n
             self.model.mean.copy_(mean)
             self.model.std.copy_(var.sqrt().clamp(min=1e-3))
         self.gens = member_generators([derive_seed(s, "energy-pcd") for s in seeds])
-        self.buffer = torch.stack([torch.rand(cfg.buffer_size, d, generator=g) * 2 - 1 for g in self.gens])
+        self.buffer = torch.stack([torch.rand(cfg.buffer_size, d, generator=g) * 2 - 1 for g in self.gens]).to(self.device)
         self.opt = MemberAdam(self.model.parameters(), cfg.learning_rate)
-        self.offsets = (torch.arange(m) * data.shape[1]).reshape(m, 1)
+        self.offsets = (torch.arange(m) * data.shape[1]).reshape(m, 1).to(self.device)
 
     def _draws(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per member: positive rows, buffer slots, reinit mask, fresh starts, Langevin noise."""
@@ -114,8 +118,8 @@ class PCDTrainer:
             reinit.append(torch.rand(cfg.batch_size, 1, generator=g) < cfg.reinit_prob)
             fresh.append(torch.rand(cfg.batch_size, d, generator=g) * 2 - 1)
             noise.append(torch.randn(cfg.langevin_steps, cfg.batch_size, d, generator=g) * cfg.noise_std)
-        return (torch.stack(pos), torch.stack(slots), torch.stack(reinit), torch.stack(fresh),
-                torch.stack(noise, 1))
+        return tuple(t.to(self.device) for t in (torch.stack(pos), torch.stack(slots), torch.stack(reinit),
+                                                 torch.stack(fresh), torch.stack(noise, 1)))
 
     def sample(self, start: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """K Langevin steps from start [M, N, D] (standardised space); noise [K, M, N, D]."""
@@ -132,7 +136,7 @@ class PCDTrainer:
         cfg = self.cfg
         pos_idx, slots, reinit, fresh, noise = self._draws()
         m = len(self.gens)
-        rows = torch.arange(m).reshape(m, 1)
+        rows = torch.arange(m, device=self.device).reshape(m, 1)
         start = torch.where(reinit, fresh, self.buffer[rows, slots])
         negatives = self.sample(start, noise)
         self.buffer[rows, slots] = negatives
@@ -174,10 +178,12 @@ def diagnostics(trainer: PCDTrainer, n_random: int = 1000) -> dict[str, list[flo
     space (where the sampler starts), and of the final buffer samples."""
     model = trainer.model
     m, _, d = trainer.data.shape
-    mask = torch.arange(trainer.data.shape[1]).reshape(1, -1) < trainer.counts.reshape(-1, 1)
-    e_data = (model(trainer.data) * mask).sum(1) / trainer.counts
+    counts = trainer.counts.to(trainer.device)
+    mask = torch.arange(trainer.data.shape[1], device=trainer.device).reshape(1, -1) < counts.reshape(-1, 1)
+    e_data = (model(trainer.data) * mask).sum(1) / counts
     draws = torch.stack([torch.rand(n_random, d, generator=g) * 2 - 1
                          for g in member_generators([derive_seed(s, "energy-diagnostics") for s in trainer.seeds])])
+    draws = draws.to(trainer.device)
     e_random = model.energy_scaled(draws).mean(1)
     e_samples = model.energy_scaled(trainer.buffer).mean(1)
     return {"expert": e_data.tolist(), "random": e_random.tolist(), "samples": e_samples.tolist(),
@@ -226,32 +232,48 @@ class EnergyFit:
 
 
 def fit_members(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int],
-                progress: bool = False, label: str = "") -> EnergyFit:
+                progress: bool = False, label: str = "", device: str = "cpu") -> EnergyFit:
     """Fit the energy models of one group of members (data [M, Nmax, D], counts [M])."""
     from tqdm.auto import tqdm
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    trainer = PCDTrainer(data, counts, cfg, seeds)
+    trainer = PCDTrainer(data, counts, cfg, seeds, device)
     bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [{len(seeds)} members]", disable=not progress,
                mininterval=2.0)
     history = trainer.train(bar)
-    state = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}  # not views of the optimiser
+    state = {k: v.detach().cpu().clone() for k, v in trainer.model.state_dict().items()}  # not views of the optimiser
+    history = EBMHistory(*(t.cpu() for t in (history.loss, history.energy_pos, history.energy_neg)))
     return EnergyFit(state, history, diagnostics(trainer))
 
 
-def fit_parallel(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int], workers: int,
-                 progress: bool = False, label: str = "") -> EnergyFit:
-    """:func:`fit_members` with the members split over ``workers`` processes (results unchanged)."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
+@dataclass(frozen=True)
+class EnergyJob:
+    """One group of members to fit (the arguments of :func:`fit_members`)."""
 
+    data: torch.Tensor
+    counts: torch.Tensor
+    cfg: EBMConfig
+    seeds: list[int]
+    progress: bool
+    label: str
+    device: str
+
+
+def fit_job(job: EnergyJob, position: int = 0) -> EnergyFit:
+    """:func:`fit_members` of one job (a worker's entry point)."""
+    return fit_members(job.data, job.counts, job.cfg, job.seeds, job.progress, job.label, job.device)
+
+
+def fit_parallel(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int], workers: int,
+                 progress: bool = False, label: str = "", device: str = "cpu") -> EnergyFit:
+    """:func:`fit_members` with the members split over ``workers`` processes (results unchanged)."""
     groups = member_groups(len(seeds), workers)
     if len(groups) == 1:
-        return fit_members(data, counts, cfg, seeds, progress, label)
-    args = [(data[g].clone(), counts[g].clone(), cfg, [seeds[i] for i in g], progress, label) for g in groups]
-    with ProcessPoolExecutor(len(groups), mp_context=get_context("spawn")) as pool:
-        parts = list(pool.map(fit_members, *zip(*args)))
+        return fit_members(data, counts, cfg, seeds, progress, label, device)
+    jobs = [EnergyJob(data[g].clone(), counts[g].clone(), cfg, [seeds[i] for i in g], progress, label, device)
+            for g in groups]
+    parts = map_in_processes(fit_job, jobs)
     return EnergyFit(
         {k: torch.cat([p.state_dict[k] for p in parts]) for k in parts[0].state_dict},
         EBMHistory(*(torch.cat([getattr(p.history, f) for p in parts], 1) for f in ("loss", "energy_pos", "energy_neg"))),

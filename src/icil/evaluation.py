@@ -47,7 +47,7 @@ def scaled_return(value: np.ndarray | float, random: float, expert: float) -> np
 
 def evaluate_members(method: Method, env_id: str, envs: list[EvalEnv],
                      spec: SpuriousConfig, expert: Callable[[np.ndarray], np.ndarray], seeds: list[np.ndarray],
-                     noise_seed: int, progress: bool = True) -> MemberReturns:
+                     noise_seed: int, progress: bool = True, position: int = 0) -> MemberReturns:
     """Roll out every member of ``method``: member k runs ``len(seeds[k])`` episodes in ``envs[k]``
     with reset seeds ``seeds[k]`` [episodes]. Results are per member, arrays [M]."""
     k = method.n_members
@@ -59,13 +59,13 @@ def evaluate_members(method: Method, env_id: str, envs: list[EvalEnv],
     matches = np.zeros(k)
     steps = np.zeros(k)
     bar = tqdm(total=env.max_steps, desc=f"rollout {k}x{episodes}", disable=not progress, leave=False,
-               mininterval=2.0)
+               mininterval=2.0, position=position)
 
     @torch.inference_mode()
     def act(states: np.ndarray, active: np.ndarray) -> np.ndarray:
         per_member = states.reshape(k, episodes, -1)
         obs = spurious.observe(per_member, w, index_values, spec, noise_rng)
-        actions = method.policy_logits(torch.from_numpy(obs)).argmax(-1).reshape(-1).numpy()
+        actions = method.policy_logits(torch.from_numpy(obs).to(method.device)).argmax(-1).reshape(-1).cpu().numpy()
         expert_actions = expert(states[active])
         hit = np.zeros(len(states))
         hit[active] = expert_actions == actions[active]
@@ -101,9 +101,10 @@ class EvalJob:
     noise_seed: int
     torch_threads: int = 1
     progress: bool = True
+    device: str = "cpu"
 
 
-def run_eval_job(job: EvalJob) -> MemberReturns:
+def run_eval_job(job: EvalJob, position: int = 0) -> MemberReturns:
     """Rebuild the job's members and expert, then :func:`evaluate_members`."""
     from pathlib import Path
 
@@ -111,8 +112,8 @@ def run_eval_job(job: EvalJob) -> MemberReturns:
     from icil.training import load_method
 
     torch.set_num_threads(job.torch_threads)
-    method = load_method(job.method, job.method_config, job.task, job.train, job.members, job.state_dict)
+    method = load_method(job.method, job.method_config, job.task, job.train, job.members, job.state_dict).to(job.device)
     expert = ExpertPolicy.load(Path(job.expert_model),
                                Path(job.expert_vecnormalize) if job.expert_vecnormalize else None)
     return evaluate_members(method, job.env_id, job.envs, job.spec, expert.act, job.seeds, job.noise_seed,
-                            job.progress)
+                            job.progress, position)

@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from icil.config import ConfigError, Params, load_params
+from icil.config import ConfigError
+from icil.params import Params, load_params
 from icil.nn import accel
 from icil.nn.device import provenance, resolve_device
 
@@ -68,12 +69,13 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None) -> 
 
 def setup(params_path: str, overrides: list[str] | None = None) -> Params:
     """Validate the params file (with ``overrides``) and apply the runtime settings: threads, the
-    device (``runtime.device`` becomes ``cpu`` or ``cuda``) and the operators (our CPU operators are
-    built and checked once here, see :mod:`icil.nn.accel`); exit naming the key on a bad value."""
+    device (``runtime.device`` becomes ``cpu`` or ``cuda``) and the operators (``runtime.operators``,
+    or the environment variable ICIL_OPERATORS where set; our CPU operators are built and checked
+    once here, see :mod:`icil.nn.accel`); exit naming the key on a bad value."""
     try:
         params = load_params(params_path, overrides)
         params.runtime.device = resolve_device(params.runtime.device)
-        accel.configure(params.runtime.operators)
+        accel.configure(os.environ.get(accel.ENV_VAR) or params.runtime.operators)
     except (ConfigError, accel.OperatorsUnavailable) as err:
         raise SystemExit(f"error: {err}") from None
     torch.set_num_threads(params.runtime.torch_threads)

@@ -20,7 +20,7 @@ from icil.config import ConfigError, DecoderConfig, EncoderConfig, IRMConfig, Ne
 from icil.methods.irm import irmv1_objective
 from icil.nn.batched import member_generators
 from icil.nn.factory import MemberNetwork, Shape, is_frame
-from icil.nn.optim import MemberAdam
+from icil.nn.optim import MemberAdam, adam
 
 
 @dataclass(frozen=True)
@@ -87,12 +87,6 @@ def straight_through_gumbel(logits: torch.Tensor, gumbel: torch.Tensor, temperat
     soft = torch.softmax((logits + gumbel) / temperature, -1)
     hard = torch.nn.functional.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
     return hard + soft - soft.detach()
-
-
-def adam(params, lr: float) -> MemberAdam:
-    """Adam over member-batched parameters: elementwise, so exactly M independent Adams, and
-    bit-identical whichever members share the batch (:class:`icil.nn.optim.MemberAdam`)."""
-    return MemberAdam(params, lr)
 
 
 def network_spec(config: Any, train: TrainConfig, role: str) -> NetworkConfig:

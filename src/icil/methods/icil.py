@@ -24,8 +24,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from icil.config import NetworkConfig, TrainConfig, bounded
-from icil.methods.base import Batch, Method, TaskSpec, adam, networks_field, straight_through_gumbel
-from icil.nn.optim import MemberAdam
+from icil.methods.base import Batch, Method, TaskSpec, networks_field, straight_through_gumbel
+from icil.nn.optim import MemberAdam, adam
 
 ROUTES: dict[str, tuple[str, ...]] = {
     "inv": ("phi",),

@@ -27,9 +27,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from icil.config import IRMConfig, NetworkConfig, TrainConfig, bounded
-from icil.methods.base import Batch, RiskMethod, TaskSpec, adam, networks_field, straight_through_gumbel
+from icil.methods.base import Batch, RiskMethod, TaskSpec, networks_field, straight_through_gumbel
 from icil.nn.batched import BatchedLinear
-from icil.nn.optim import MemberAdam
+from icil.nn.optim import MemberAdam, adam
 
 
 @dataclass
@@ -121,7 +121,7 @@ class ValueDICE(RiskMethod):
         return total
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
-        m, e, b, _ = batch.obs.shape
+        m, e, b = batch.actions.shape
         self._gumbel_noise = self.gumbel_noise((e, 2 * b, self.task.n_actions))
         try:
             actor_loss, risks, metrics = self.risk_objective(batch, iteration)

@@ -4,6 +4,13 @@ One forward pass evaluates M independent networks on M independent inputs with b
 matrix products. Member m's output depends only on member m's parameters and inputs, so the
 gradient of a sum of per-member losses with respect to member m's parameters is exactly member
 m's own gradient.
+
+Why batched products and not ``torch.func.vmap`` or ``torch.compile``: ``vmap`` over a per-member
+``functional_call`` lowers an MLP's layers to the same batched matrix products (``bmm``) with more
+dispatch around them, and ``torch.compile`` spends tens of seconds compiling each method's step at
+every stage start and still calls the same products for the matrices, for networks whose whole
+step takes milliseconds. The products themselves are the cost on the CPU, so the one step beyond
+torch's operators that pays is our member-by-member MLP (:mod:`icil.nn.accel`).
 """
 
 from __future__ import annotations

@@ -87,3 +87,9 @@ class MemberAdam:
         self.adam.step()
         for p, view in self.borrowed:
             p.copy_(view)
+
+
+def adam(params: Iterable[nn.Parameter], lr: float) -> MemberAdam:
+    """Adam over member-batched parameters: elementwise, so exactly M independent Adams, and
+    bit-identical whichever members share the batch."""
+    return MemberAdam(params, lr)

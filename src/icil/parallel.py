@@ -1,0 +1,51 @@
+"""The one place where work is spread over worker processes (``runtime.workers``): the member groups of
+the train, ebm and MIMIC stages and the evaluation jobs.
+
+Results must not depend on the split. Member-batched operators give each member the same bits
+whatever its neighbours, with one exception among torch's operators: ``bmm`` over a single matrix
+with a one-column output takes a matrix-vector kernel that rounds differently from the batched one.
+So no group ever holds a single member when there are two or more.
+
+Workers are started with ``spawn`` (a clean interpreter, no forked torch state) and inherit the
+parent's environment, so the operator choice made by the stage (:mod:`icil.nn.accel`) holds in them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any, TypeVar
+
+import numpy as np
+
+from icil.nn.allocator import huge_pages_for_workers
+
+R = TypeVar("R")
+
+
+def member_groups(n_members: int, workers: int) -> list[np.ndarray]:
+    """Contiguous, near-equal index groups [k] covering range(n_members), at most ``workers``
+    of them and none of size 1 (unless n_members is 1)."""
+    if n_members < 1:
+        raise ValueError("member_groups needs at least one member")
+    n_groups = max(1, min(workers, n_members // 2))
+    return np.array_split(np.arange(n_members), n_groups)
+
+
+def map_in_processes(fn: Callable[[Any, int], R], jobs: Sequence[Any], workers: int | None = None, *,
+                     huge_pages: bool = False) -> list[R]:
+    """``[fn(job, position) for position, job in enumerate(jobs)]`` over ``workers`` processes (default:
+    one per job; in this process when that is one), in order. ``position`` is the job's progress-bar
+    line among the workers. ``huge_pages``: workers run glibc's malloc on transparent huge pages
+    (:func:`icil.nn.allocator.huge_pages_for_workers`)."""
+    n = min(workers or len(jobs), len(jobs))
+    positions = [i % max(n, 1) for i in range(len(jobs))]
+    if n <= 1:
+        return [fn(job, 0) for job in jobs]
+    with contextlib.ExitStack() as stack:
+        if huge_pages:
+            stack.enter_context(huge_pages_for_workers())
+        pool = stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn")))
+        return list(pool.map(fn, jobs, positions))

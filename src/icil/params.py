@@ -1,0 +1,155 @@
+"""The whole params file, validated: every section against its schema (:mod:`icil.config`) and the
+``methods`` entries against the method registry's schemas, then the cross-section checks.
+
+This module sits above both the schema and the registry (which imports the schema), so neither
+imports the other's caller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from icil.config import (
+    ConfigError,
+    DemosConfig,
+    EBMConfig,
+    EnvConfig,
+    EvaluateConfig,
+    ExpertsConfig,
+    GridConfig,
+    MimicConfig,
+    ReportConfig,
+    RuntimeConfig,
+    SpuriousConfig,
+    StudiesConfig,
+    TrackingConfig,
+    TrainConfig,
+    parse_section,
+    read_params,
+)
+from icil.methods.registry import method_schema
+
+SECTIONS: dict[str, type] = {
+    "grid": GridConfig,
+    "spurious": SpuriousConfig,
+    "experts": ExpertsConfig,
+    "demos": DemosConfig,
+    "train": TrainConfig,
+    "ebm": EBMConfig,
+    "ebm_mimic": EBMConfig,
+    "mimic": MimicConfig,
+    "mimic_train": TrainConfig,
+    "evaluate": EvaluateConfig,
+    "report": ReportConfig,
+    "studies": StudiesConfig,
+    "runtime": RuntimeConfig,
+    "tracking": TrackingConfig,
+}
+"""Top-level sections with a fixed schema; `envs` and `methods` are keyed by name."""
+
+FREE_SECTIONS = ("envs", "methods")
+VARIANT_KEY = "variant_of"
+"""A methods entry with ``variant_of: <registered method>`` is that method with other settings
+(an ablation): ``icil_no_inv: {<<: *icil, variant_of: icil, w_inv: 0.0}``."""
+
+
+@dataclass(frozen=True)
+class Params:
+    """The validated params file. Sections a stage does not need are still validated."""
+
+    grid: GridConfig
+    envs: dict[str, EnvConfig]
+    spurious: SpuriousConfig
+    experts: ExpertsConfig
+    demos: DemosConfig
+    train: TrainConfig
+    ebm: EBMConfig
+    ebm_mimic: EBMConfig
+    mimic: MimicConfig
+    mimic_train: TrainConfig
+    methods: dict[str, Any]
+    evaluate: EvaluateConfig
+    report: ReportConfig
+    studies: StudiesConfig
+    runtime: RuntimeConfig
+    tracking: TrackingConfig
+    method_kinds: dict[str, str] = field(default_factory=dict)
+
+    def env(self, name: str) -> EnvConfig:
+        if name not in self.envs:
+            raise ConfigError(f"params.yaml key 'envs.{name}': unknown environment (have {sorted(self.envs)})")
+        return self.envs[name]
+
+    def method_kind(self, name: str) -> str:
+        """The registered method behind entry ``name`` (itself, or its ``variant_of``)."""
+        self.method(name)
+        return self.method_kinds.get(name, name)
+
+    def method(self, name: str) -> Any:
+        if name not in self.methods:
+            raise ConfigError(f"params.yaml key 'methods.{name}': unknown method (have {sorted(self.methods)})")
+        return self.methods[name]
+
+
+def load_params(path: Path | str = "params.yaml", overrides: list[str] | None = None) -> Params:
+    """Read and validate the whole params file (every section, so a typo anywhere stops early)."""
+    path = Path(path)
+    data = read_params(path, overrides)
+    unknown = sorted(set(data) - set(SECTIONS) - set(FREE_SECTIONS))
+    if unknown:
+        raise ConfigError(f"params.yaml key '{unknown[0]}': unknown section "
+                          f"(known: {sorted([*SECTIONS, *FREE_SECTIONS])})")
+    parsed = {name: parse_section(data.get(name), schema, name) for name, schema in SECTIONS.items()}
+    envs = {k: parse_section(v, EnvConfig, f"envs.{k}") for k, v in (data.get("envs") or {}).items()}
+    methods, kinds = {}, {}
+    for name, raw in (data.get("methods") or {}).items():
+        section = dict(raw or {})
+        kinds[name] = str(section.pop(VARIANT_KEY, name))
+        methods[name] = parse_section(section, method_schema(kinds[name], f"methods.{name}"), f"methods.{name}")
+    params = Params(envs=envs, methods=methods, method_kinds=kinds, **parsed)
+    _cross_check(params)
+    return params
+
+
+def _cross_check(p: Params) -> None:
+    for i, env in enumerate(p.grid.envs):
+        if env not in p.envs:
+            raise ConfigError(f"params.yaml key 'grid.envs[{i}]': {env!r} has no section under 'envs'")
+        if env not in p.experts.agents:
+            raise ConfigError(f"params.yaml key 'grid.envs[{i}]': {env!r} has no section under 'experts.agents'")
+    for i, method in enumerate(p.grid.methods):
+        if method not in p.methods:
+            raise ConfigError(f"params.yaml key 'grid.methods[{i}]': {method!r} has no section under 'methods'")
+    for key in ("ablation_methods", "noise_methods"):
+        for i, method in enumerate(getattr(p.studies, key)):
+            if method not in p.methods:
+                raise ConfigError(f"params.yaml key 'studies.{key}[{i}]': {method!r} has no section under 'methods'")
+    for i, n in enumerate(p.grid.n_traj):
+        if n < 1:
+            raise ConfigError(f"params.yaml key 'grid.n_traj[{i}]': must be >= 1, got {n}")
+    need = p.grid.repetitions * max(p.grid.n_traj)
+    if p.demos.trajectories_per_env < need:
+        raise ConfigError(
+            f"params.yaml key 'demos.trajectories_per_env': {p.demos.trajectories_per_env} is too few for "
+            f"{p.grid.repetitions} disjoint repetitions of n_traj={max(p.grid.n_traj)} (need {need})")
+    if len(p.spurious.train_factors) < 2:
+        raise ConfigError("params.yaml key 'spurious.train_factors': need at least 2 training environments")
+    n_envs = len(p.spurious.train_factors)
+    if p.train.batch_size % n_envs:
+        raise ConfigError(f"params.yaml key 'train.batch_size': {p.train.batch_size} is not divisible by "
+                          f"the {n_envs} training environments")
+    for i, method in enumerate(p.mimic.methods):
+        if method not in p.methods:
+            raise ConfigError(f"params.yaml key 'mimic.methods[{i}]': {method!r} has no section under 'methods'")
+    envs = p.mimic.environments
+    if len(envs.sizes) != 3 or min(envs.sizes) < 1:
+        raise ConfigError(f"params.yaml key 'mimic.environments.sizes': need 3 sizes >= 1, got {envs.sizes}")
+    if len(envs.train_p) != 2 or not all(0.0 <= q <= 1.0 for q in envs.train_p):
+        raise ConfigError(f"params.yaml key 'mimic.environments.train_p': need 2 probabilities, got {envs.train_p}")
+    if p.mimic_train.batch_size % 2:
+        raise ConfigError(f"params.yaml key 'mimic_train.batch_size': {p.mimic_train.batch_size} is not divisible "
+                          "by the 2 training environments")
+    if p.spurious.test_factor_low > p.spurious.test_factor_high:
+        raise ConfigError("params.yaml key 'spurious.test_factor_low': greater than test_factor_high")
