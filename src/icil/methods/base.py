@@ -128,8 +128,9 @@ class Method(nn.Module, ABC):
 
     @property
     def device(self) -> torch.device:
-        """Where the members' parameters are."""
-        return next(self.parameters()).device
+        """Where the members' parameters are (the CPU for a method without any)."""
+        first = next(self.parameters(), None)
+        return torch.device("cpu") if first is None else first.device
 
     def network(self, role: str, in_shape: Shape, out_shape: Shape, *, copies: int = 1, extra_in: int = 0,
                 generators: list[torch.Generator] | None = None) -> MemberNetwork:
