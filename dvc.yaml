@@ -51,6 +51,8 @@ stages:
       - stages/ebm.py
       - src/icil/ebm.py
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/seeding.py
       - data/demos/${item.env}.npz
     params:
@@ -73,6 +75,8 @@ stages:
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/ebm.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
@@ -102,6 +106,8 @@ stages:
       - src/icil/experts.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/seeding.py
       - runs/train/${item.env}/${item.method}
       - data/experts/${item.env}
@@ -128,6 +134,8 @@ stages:
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/ebm.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
@@ -157,6 +165,8 @@ stages:
       - src/icil/experts.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/seeding.py
       - runs/train/${studies.ablation_env}/${item.method}
       - data/experts/${studies.ablation_env}
@@ -203,6 +213,8 @@ stages:
       - stages/ebm.py
       - src/icil/ebm.py
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/seeding.py
       - runs/noise/${item.n_noise}/demos.npz
     params:
@@ -226,6 +238,8 @@ stages:
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/ebm.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
@@ -256,6 +270,8 @@ stages:
       - src/icil/experts.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/seeding.py
       - runs/noise/${item.n_noise}/train/${item.method}
       - data/experts/${studies.noise_env}
@@ -348,6 +364,8 @@ stages:
       - stages/mimic_ebm.py
       - src/icil/ebm.py
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/mimic/experiment.py
       - src/icil/seeding.py
       - data/mimic/demos
@@ -369,6 +387,8 @@ stages:
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/ebm.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
@@ -394,6 +414,8 @@ stages:
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
       - src/icil/mimic/experiment.py
       - runs/mimic/train/${item.method}
       - data/mimic/demos
