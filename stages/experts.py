@@ -39,10 +39,10 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
                               agent.normalize_obs, tmp, progress=params.runtime.progress)
         training = {"timesteps": result.timesteps, "kept_timesteps": result.kept_timesteps,
                     "reached_target": result.reached_target, "best_eval_mean": result.best_eval_mean,
-                    "wall_seconds": result.wall_seconds,
                     "eval_history": [list(map(float, h)) for h in result.eval_history]}
         for steps, mean, _ in result.eval_history:
             tracker.log_metrics({"eval_mean_return": mean}, step=int(steps))
+        tracker.log_metrics({"training_wall_seconds": result.wall_seconds})  # not in table3.json: outputs stay deterministic
     vecnorm = tmp / VECNORMALIZE_FILE
     expert = ExpertPolicy.load(tmp / MODEL_FILE, vecnorm if vecnorm.exists() else None)
     row = table3_row(gym_id, lambda s, active: expert.act(s), params.experts.table3_episodes,

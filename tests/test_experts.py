@@ -149,7 +149,7 @@ def test_same_seed_same_actions(tmp_path: Path, cartpole_ppo: tuple[Path, Expert
 
 
 def test_failed_save_leaves_no_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    def half_write(self: PPO, path: Path) -> None:
+    def half_write(self: PPO, path: Path, **kwargs) -> None:
         Path(path).write_bytes(b"PK half")
         raise KeyboardInterrupt
 
@@ -158,3 +158,24 @@ def test_failed_save_leaves_no_model(tmp_path: Path, monkeypatch: pytest.MonkeyP
     with pytest.raises(KeyboardInterrupt):
         _train(tmp_path, max_timesteps=256, eval_every=256)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_experts_stage_outputs_are_byte_identical(tmp_path: Path) -> None:
+    """Two runs of the experts stage (tiny profile, a DQN trained from scratch): every output file has the
+    same bytes (no wall time in table3.json; the model zip without timestamps or machine description)."""
+    import hashlib
+    import sys
+
+    from conftest import REPO
+    from pipeline_utils import run, stage_env, tiny_params
+
+    params = tmp_path / "params.yaml"
+    tiny_params(params)
+    digests = []
+    for i in range(2):
+        out = tmp_path / f"run{i}"
+        run([sys.executable, str(REPO / "stages/experts.py"), "--env", "cartpole", "--out", str(out),
+             "--params", str(params)], cwd=tmp_path, env=stage_env())
+        digests.append({p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())})
+    assert digests[0] == digests[1]
+    assert set(digests[0]) == {"model.zip", "table3.json"}

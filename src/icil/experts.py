@@ -7,6 +7,7 @@ import inspect
 import json
 import os
 import pickle
+import re
 import time
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
@@ -90,6 +91,36 @@ def build_kwargs(algo: str, hyperparams: Mapping[str, Any]) -> dict[str, Any]:
             raise ValueError(f"unknown {algo.upper()} hyperparameter {key!r}")
         kwargs[key] = _parse_schedule(key, value) if key in _SCHEDULE_KEYS else value
     return kwargs
+
+
+RUN_DEPENDENT_PARAMS = ["start_time", "ep_info_buffer", "ep_success_buffer"]
+"""What SB3 saves that depends on when and how fast training ran (wall-clock start, episode
+timestamps), not on the weights: left out of the saved model."""
+MACHINE_DEPENDENT_ENTRIES = ("system_info.txt",)
+"""Zip entries describing the machine that saved the model (OS, versions), left out."""
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def save_model(model: BaseAlgorithm, path: Path) -> None:
+    """Save an SB3 model so that the file's bytes depend on its weights and settings only: no wall
+    times, no machine description, no memory addresses (in the human-readable reprs that SB3 writes beside
+    each serialized object, which its loader ignores), fixed zip timestamps and entry order."""
+    raw = path.with_name(f".{path.name}.raw.zip")
+    try:
+        model.save(raw, exclude=RUN_DEPENDENT_PARAMS)
+        with zipfile.ZipFile(raw) as src, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as dst:
+            for name in sorted(src.namelist()):
+                if name in MACHINE_DEPENDENT_ENTRIES:
+                    continue
+                info = zipfile.ZipInfo(name, date_time=ZIP_DATE)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                content = src.read(name)
+                if name == "data":  # object reprs beside each ':serialized:' value name memory addresses
+                    content = re.sub(rb" at 0x[0-9a-f]+", b"", content)
+                dst.writestr(info, content)
+    finally:
+        raw.unlink(missing_ok=True)
 
 
 def _atomic_save(save: Callable[[Path], None], path: Path) -> None:
@@ -218,7 +249,7 @@ def train_expert(
             kept = evaluator.best_timesteps
         if isinstance(env, VecNormalize):
             _atomic_save(lambda p: env.save(str(p)), vecnorm_path)
-        _atomic_save(lambda p: model.save(p), model_path)
+        _atomic_save(lambda p: save_model(model, p), model_path)
     finally:
         env.close()
         eval_env.close()
