@@ -51,9 +51,9 @@ class EnergyModel(torch.nn.Module):
     def scale(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std
 
-    def energy_scaled(self, z: torch.Tensor) -> torch.Tensor:
+    def energy_scaled(self, z: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         """Energy of already standardised inputs z [M, B, D] -> [M, B]."""
-        return self.net(z).squeeze(-1)
+        return self.net(z, frozen=frozen).squeeze(-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.energy_scaled(self.scale(x))
@@ -127,7 +127,7 @@ class PCDTrainer:
         x = start
         for k in range(self.cfg.langevin_steps):
             x = x.detach().requires_grad_(True)
-            (grad,) = torch.autograd.grad(self.model.energy_scaled(x).sum(), x)
+            (grad,) = torch.autograd.grad(self.model.energy_scaled(x, frozen=True).sum(), x)
             x = x + sign * self.cfg.step_size * grad + noise[k]
         return x.detach()
 

@@ -77,7 +77,7 @@ class EDM(RiskMethod):
         steps = torch.stack(noise, 1).to(device) * cfg.sgld_noise  # [L, M, n, *obs_shape]
         for step in steps:
             x = x.detach().requires_grad_(True)
-            (grad,) = torch.autograd.grad(self.policy(x).logsumexp(-1).sum(), x)
+            (grad,) = torch.autograd.grad(self.policy(x, frozen=True).logsumexp(-1).sum(), x)
             x = x + cfg.sgld_step_size * grad + step
         x = x.detach()
         flat_buffer.index_copy_(0, flat_index, x.reshape(-1, *shape))

@@ -104,13 +104,14 @@ class ICIL(Method):
     def _permutation(self, n: int) -> torch.Tensor:
         return self.member_draws(torch.randperm, n)
 
-    def _next_obs(self, s: torch.Tensor, eta: torch.Tensor, onehot: torch.Tensor) -> torch.Tensor:
-        """psi(g_s(s, a), g_eta_e(eta_e, a)): s, eta [M, E*b, R] (environment blocks), onehot [M, E*b, A]."""
+    def _next_obs(self, s: torch.Tensor, eta: torch.Tensor, onehot: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """psi(g_s(s, a), g_eta_e(eta_e, a)): s, eta [M, E*b, R] (environment blocks), onehot [M, E*b, A].
+        ``frozen``: the three networks' parameters as constants (the energy term, routed to pi only)."""
         m, n, _ = s.shape
         e = self.task.n_envs
-        next_s = self.g_s(torch.cat([s, onehot], -1))
-        next_eta = self.g_eta(torch.cat([eta, onehot], -1).reshape(m * e, n // e, -1)).reshape(m, n, -1)
-        return self.psi(torch.cat([next_s, next_eta], -1))
+        next_s = self.g_s(torch.cat([s, onehot], -1), frozen=frozen)
+        next_eta = self.g_eta(torch.cat([eta, onehot], -1).reshape(m * e, n // e, -1), frozen=frozen).reshape(m, n, -1)
+        return self.psi(torch.cat([next_s, next_eta], -1), frozen=frozen)
 
     def _mi(self, s: torch.Tensor, eta: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
         """MINE's Donsker-Varadhan bound per member: mean T(s, eta) - log mean exp T(s, eta[perm])."""
@@ -141,7 +142,7 @@ class ICIL(Method):
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
         with torch.set_grad_enabled(not cfg.released_code):
             sampled = straight_through_gumbel(logits, self.gumbel_noise(tuple(logits.shape[1:])), cfg.gumbel_temperature)
-            energy = self.energy_model(self._next_obs(s, eta, sampled)).mean(1)
+            energy = self.energy_model(self._next_obs(s, eta, sampled, frozen=True)).mean(1)
         return {"inv": neg_entropy, "dyn": dyn, "mi": mi, "pi": ce.reshape(m, -1).mean(1), "energy": energy,
                 "classifier": classifier.mean(1)}
 

@@ -196,10 +196,11 @@ class _MemberMLP(torch.autograd.Function):
                 out = reference_mlp(x, weights, biases, ctx.activation)
             grads = iter(torch.autograd.grad(out, inputs, grad, create_graph=True, allow_unused=True))
             return _route(x, weights, biases, grads)
+        weight_grads = any(ctx.needs_input_grad[3:])
         result = torch.ops.icil_accel.member_mlp_backward(grad, x, weights, hidden, ACTIVATIONS[ctx.activation],
-                                                          ctx.needs_input_grad[0])
+                                                          ctx.needs_input_grad[0], weight_grads)
         dx = result[0] if ctx.needs_input_grad[0] else None
-        return (dx, None, None, *result[1:])
+        return (dx, None, None, *(result[1:] if weight_grads else [None] * (2 * n)))
 
 
 def _route(x, weights, biases, grads):

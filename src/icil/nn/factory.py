@@ -14,8 +14,9 @@ description that does not fit the shapes raises :class:`icil.config.ConfigError`
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
@@ -103,12 +104,32 @@ class MemberNetwork(nn.Module):
             self.decoder = DeconvDecoder(decoder.start, decoder.channels, decoder.kernels, decoder.strides,
                                          out_shape[0], decoder.activation, copy_generators)
 
-    def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None, frozen: bool = False) -> torch.Tensor:
+        """``frozen``: the parameters as constants (gradients reach the inputs only), for a loss term that
+        must not update this network; it then skips their gradients' arithmetic."""
         g, b = x.shape[:2]
-        v = self.encoder(x) if self.encoder is not None else x.reshape(g, b, -1)
-        if extra is not None:
-            v = torch.cat([v, extra], -1)
-        v = self.mlp(v)
-        if self.decoder is not None:
-            return self.decoder(v)
+        with _frozen(self, frozen):
+            v = self.encoder(x) if self.encoder is not None else x.reshape(g, b, -1)
+            if extra is not None:
+                v = torch.cat([v, extra], -1)
+            v = self.mlp(v, frozen)
+            if self.decoder is not None:
+                return self.decoder(v)
         return v.reshape(g, b, *self.out_shape)
+
+
+@contextlib.contextmanager
+def _frozen(net: MemberNetwork, frozen: bool) -> Iterator[None]:
+    """The convolutional parts' parameters as constants inside (the MLP takes ``frozen`` itself)."""
+    convs = [p for part in (net.encoder, net.decoder) if part is not None for p in part.parameters()]
+    if not frozen or not convs:
+        yield
+        return
+    before = [p.requires_grad for p in convs]
+    for p in convs:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in zip(convs, before):
+            p.requires_grad_(flag)

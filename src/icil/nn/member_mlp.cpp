@@ -2,8 +2,8 @@
 //
 //   member_mlp_forward(x [G, N, K], weights [G, K_l, H_l], biases [G, 1, H_l], activation)
 //     -> [output [G, N, H_L], hidden outputs y_l [G, N, H_l] for every hidden layer l]
-//   member_mlp_backward(grad [G, N, H_L], x, weights, hidden outputs, activation, input_grad)
-//     -> [dx (empty unless input_grad), dW_l..., db_l...]
+//   member_mlp_backward(grad [G, N, H_L], x, weights, hidden outputs, activation, input_grad, weight_grads)
+//     -> [dx (empty unless input_grad), dW_l..., db_l... (empty unless weight_grads)]
 //
 // with y_l = act(y_{l-1} @ W_l + b_l) for the hidden layers and a linear last layer. G is the
 // member axis (members times copies). Torch runs such a network one layer over all members at a
@@ -243,15 +243,16 @@ std::vector<Tensor> member_mlp_forward(const Tensor& x_in, const std::vector<Ten
 }
 
 std::vector<Tensor> member_mlp_backward(const Tensor& grad_in, const Tensor& x_in, const std::vector<Tensor>& weights_in,
-                                        const std::vector<Tensor>& hidden_in, int64_t act, bool input_grad) {
+                                        const std::vector<Tensor>& hidden_in, int64_t act, bool input_grad,
+                                        bool weight_grads) {
   const Tensor grad = grad_in.contiguous(), x = x_in.contiguous();
   const std::vector<Tensor> weights = contiguous_all(weights_in), hidden = contiguous_all(hidden_in);
   const int64_t g = x.size(0), n = x.size(1), layers = int64_t(weights.size());
   TORCH_CHECK(int64_t(hidden.size()) == layers - 1, "member_mlp_backward: one saved output per hidden layer");
   std::vector<Tensor> dws, dbs;
   for (const Tensor& w : weights) {
-    dws.push_back(at::empty_like(w));
-    dbs.push_back(at::empty({g, 1, w.size(2)}, w.options()));
+    dws.push_back(weight_grads ? at::empty_like(w) : at::empty({0}, w.options()));
+    dbs.push_back(weight_grads ? at::empty({g, 1, w.size(2)}, w.options()) : at::empty({0}, w.options()));
   }
   Tensor dx = input_grad ? at::empty_like(x) : Tensor();
   int64_t widest = padded(x.size(2)) * n;
@@ -264,18 +265,20 @@ std::vector<Tensor> member_mlp_backward(const Tensor& grad_in, const Tensor& x_i
     for (int64_t l = layers - 1; l >= 0; --l) {
       const int64_t k = weights[l].size(1), cols = weights[l].size(2), wide = padded(cols);
       const float* h = l == 0 ? x.data_ptr<float>() + m * n * k : hidden[l - 1].data_ptr<float>() + m * n * k;
-      // db = the sum of dz's rows
-      float* db = dbs[l].data_ptr<float>() + m * cols;
-      std::fill(db, db + cols, 0.0f);
-      for (int64_t i = 0; i < n; ++i)
-        for (int64_t c = 0; c < cols; ++c) db[c] += dz[i * wide + c];
-      // dW = h^T @ dz: A[r, i] = h[i * k + r]
-      float* dw = dws[l].data_ptr<float>() + m * k * cols;
-      if (wide == cols) {
-        matmul(h, 1, k, dz.data(), wide, dw, cols, k, n, wide);
-      } else {
-        matmul(h, 1, k, dz.data(), wide, tmp.data(), wide, k, n, wide);
-        for (int64_t r = 0; r < k; ++r) std::memcpy(dw + r * cols, tmp.data() + r * wide, cols * sizeof(float));
+      if (weight_grads) {
+        // db = the sum of dz's rows
+        float* db = dbs[l].data_ptr<float>() + m * cols;
+        std::fill(db, db + cols, 0.0f);
+        for (int64_t i = 0; i < n; ++i)
+          for (int64_t c = 0; c < cols; ++c) db[c] += dz[i * wide + c];
+        // dW = h^T @ dz: A[r, i] = h[i * k + r]
+        float* dw = dws[l].data_ptr<float>() + m * k * cols;
+        if (wide == cols) {
+          matmul(h, 1, k, dz.data(), wide, dw, cols, k, n, wide);
+        } else {
+          matmul(h, 1, k, dz.data(), wide, tmp.data(), wide, k, n, wide);
+          for (int64_t r = 0; r < k; ++r) std::memcpy(dw + r * cols, tmp.data() + r * wide, cols * sizeof(float));
+        }
       }
       if (l == 0 && !input_grad) break;
       // dh = dz @ W^T, then through the activation of the layer below
@@ -303,7 +306,8 @@ std::vector<Tensor> member_mlp_backward(const Tensor& grad_in, const Tensor& x_i
 
 TORCH_LIBRARY(icil_accel, m) {
   m.def("member_mlp_forward(Tensor x, Tensor[] weights, Tensor[] biases, int activation) -> Tensor[]");
-  m.def("member_mlp_backward(Tensor grad, Tensor x, Tensor[] weights, Tensor[] hidden, int activation, bool input_grad) -> Tensor[]");
+  m.def("member_mlp_backward(Tensor grad, Tensor x, Tensor[] weights, Tensor[] hidden, int activation, bool input_grad, "
+        "bool weight_grads) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(icil_accel, CPU, m) {
