@@ -8,6 +8,7 @@ stages:
       env: ${grid.envs}
     cmd: python stages/experts.py --env ${item.env} --out data/experts/${item.env}
     deps:
+      - experts/${item.env}
       - stages/experts.py
       - src/icil/experts.py
       - src/icil/table3.py

@@ -35,7 +35,8 @@ experts:                    # Table 3 and the demonstrators (SB3, raw state)
   agents:
     acrobot:
       algo: ppo
-      pretrained: null      # path to an SB3 .zip to skip training
+      pretrained: experts/acrobot/model.zip   # the pinned demonstrator (experts/README.md); null trains one
+      pretrained_vecnormalize: experts/acrobot/vecnormalize.pkl
       max_timesteps: 1000000
       target_return: -87.32
       eval_every: 16384
@@ -47,7 +48,7 @@ experts:                    # Table 3 and the demonstrators (SB3, raw state)
       paper_expert: "-87.32 ± 12.02"
     cartpole:
       algo: dqn
-      pretrained: null
+      pretrained: experts/cartpole/model.zip
       max_timesteps: 100000
       target_return: 500.0
       eval_every: 2500

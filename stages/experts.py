@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from icil.tracking import Tracker, flatten, stage_run
 
 def main() -> None:
     args = parse_args("Train or load the expert of one task and measure Table 3.", "env", "out")
-    params = setup(args.params)
+    params = setup(args.params, args.set)
     gym_id = params.env(args.env).gym_id
     out = Path(args.out)
     with stage_run(params.tracking.enabled, repo_root(), "experts", f"experts@{args.env}",
@@ -32,7 +33,9 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
         shutil.copyfile(agent.pretrained, tmp / MODEL_FILE)
         if agent.pretrained_vecnormalize:
             shutil.copyfile(agent.pretrained_vecnormalize, tmp / VECNORMALIZE_FILE)
-        training = {"pretrained": agent.pretrained}
+        record = Path(agent.pretrained).with_name("training.json")  # how a pinned expert was trained
+        training = {"pretrained": agent.pretrained,
+                    **(json.loads(record.read_text())["training"] if record.exists() else {})}
     else:
         result = train_expert(gym_id, agent.algo, agent.hyperparams, agent.max_timesteps, agent.target_return,
                               agent.eval_every, agent.eval_episodes, params.experts.seed, agent.n_envs,

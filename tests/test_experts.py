@@ -161,8 +161,9 @@ def test_failed_save_leaves_no_model(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
 
 def test_experts_stage_outputs_are_byte_identical(tmp_path: Path) -> None:
-    """Two runs of the experts stage (tiny profile, a DQN trained from scratch): every output file has the
-    same bytes (no wall time in table3.json; the model zip without timestamps or machine description)."""
+    """Two runs of the experts stage training a DQN from scratch (tiny profile, ``pretrained`` set to null):
+    every output file has the same bytes (no wall time in table3.json; the model zip without timestamps,
+    machine description or memory addresses). With the pinned demonstrator the model is its bytes."""
     import hashlib
     import sys
 
@@ -171,11 +172,15 @@ def test_experts_stage_outputs_are_byte_identical(tmp_path: Path) -> None:
 
     params = tmp_path / "params.yaml"
     tiny_params(params)
-    digests = []
-    for i in range(2):
-        out = tmp_path / f"run{i}"
+
+    def stage(out: Path, *overrides: str) -> dict[str, str]:
+        sets = [arg for o in overrides for arg in ("--set", o)]
         run([sys.executable, str(REPO / "stages/experts.py"), "--env", "cartpole", "--out", str(out),
-             "--params", str(params)], cwd=tmp_path, env=stage_env())
-        digests.append({p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())})
-    assert digests[0] == digests[1]
-    assert set(digests[0]) == {"model.zip", "table3.json"}
+             "--params", str(params), *sets], cwd=REPO, env=stage_env(MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/m.db"))
+        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())}
+
+    scratch = [stage(tmp_path / f"run{i}", "experts.agents.cartpole.pretrained=null") for i in range(2)]
+    assert scratch[0] == scratch[1]
+    assert set(scratch[0]) == {"model.zip", "table3.json"}
+    pinned = stage(tmp_path / "pinned")
+    assert pinned["model.zip"] == hashlib.sha256((REPO / "experts/cartpole/model.zip").read_bytes()).hexdigest()
