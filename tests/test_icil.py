@@ -110,3 +110,15 @@ def test_environment_classifier_on_phi_is_near_chance(cartpole_demos: Path) -> N
         on_raw = (raw(obs)[0].argmax(-1) == env).float().mean()
     assert on_raw > 0.8, float(on_raw)
     assert abs(float(on_phi) - 0.5) < 0.1, float(on_phi)
+
+
+@pytest.mark.parametrize("term, route", [("pi", ("policy",)), ("dyn", ("psi", "g_s")), ("inv", ("phi", "c_s"))])
+def test_the_gradient_routes_are_built_from_routes(term: str, route: tuple[str, ...], batch: Batch,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Change one entry of ROUTES and the groups that receive that term's gradient change with it."""
+    import icil.methods.icil as icil_module
+
+    monkeypatch.setitem(icil_module.ROUTES, term, route)
+    weights = {f"w_{t}": float(t == term) for t in TERMS}
+    method = icil(TaskSpec(7, 2, 2), [1, 2], **weights)
+    assert updated_groups(method, batch) == set(route) | OWN

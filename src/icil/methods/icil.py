@@ -36,7 +36,9 @@ ROUTES: dict[str, tuple[str, ...]] = {
     "classifier": ("c_s",),
     "mine": ("mine",),
 }
-"""Which parameter groups each loss term updates (Algorithm 2, lines 16-28)."""
+"""Which parameter groups each loss term updates (Algorithm 2, lines 16-28). :meth:`ICIL.loss_terms`
+builds each term's graph from this table: a network off a term's route runs frozen in it, a latent
+from a group off the route enters detached."""
 
 
 @dataclass
@@ -73,10 +75,6 @@ class ICIL(Method):
         self.mine = self.network("mine", (2 * r,), (1,))
         self.policy = self.network("policy", (r,), (a,))
         object.__setattr__(self, "energy_model", None)  # frozen and external: not in the state dict
-        groups = self.groups()
-        # The two backward passes of compute_gradients: their parameters, fixed once built.
-        self.first_pass = [p for k in ("phi", "g_s", "psi", "mu", "g_eta", "policy") for p in groups[k]]
-        self.second_pass = groups["c_s"] + groups["mine"] + groups["policy"]
 
     def build_optimisers(self) -> list[MemberAdam]:
         groups, cfg, lr = self.groups(), self.config, self.train_cfg.learning_rate
@@ -104,25 +102,38 @@ class ICIL(Method):
     def _permutation(self, n: int) -> torch.Tensor:
         return self.member_draws(torch.randperm, n)
 
-    def _next_obs(self, s: torch.Tensor, eta: torch.Tensor, onehot: torch.Tensor, frozen: bool = False) -> torch.Tensor:
-        """psi(g_s(s, a), g_eta_e(eta_e, a)): s, eta [M, E*b, R] (environment blocks), onehot [M, E*b, A].
-        ``frozen``: the three networks' parameters as constants (the energy term, routed to pi only)."""
+    def _next_obs(self, s: torch.Tensor, eta: torch.Tensor, onehot: torch.Tensor, term: str) -> torch.Tensor:
+        """psi(g_s(s, a), g_eta_e(eta_e, a)) in loss term ``term``: s, eta [M, E*b, R] (environment blocks),
+        onehot [M, E*b, A]; each network frozen where the term's route leaves it out."""
         m, n, _ = s.shape
         e = self.task.n_envs
-        next_s = self.g_s(torch.cat([s, onehot], -1), frozen=frozen)
-        next_eta = self.g_eta(torch.cat([eta, onehot], -1).reshape(m * e, n // e, -1), frozen=frozen).reshape(m, n, -1)
-        return self.psi(torch.cat([next_s, next_eta], -1), frozen=frozen)
+        next_s = self.g_s(torch.cat([s, onehot], -1), frozen=self._frozen(term, "g_s"))
+        next_eta = self.g_eta(torch.cat([eta, onehot], -1).reshape(m * e, n // e, -1),
+                              frozen=self._frozen(term, "g_eta")).reshape(m, n, -1)
+        return self.psi(torch.cat([next_s, next_eta], -1), frozen=self._frozen(term, "psi"))
 
-    def _mi(self, s: torch.Tensor, eta: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    def _mi(self, s: torch.Tensor, eta: torch.Tensor, perm: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         """MINE's Donsker-Varadhan bound per member: mean T(s, eta) - log mean exp T(s, eta[perm])."""
         shuffled = torch.gather(eta, 1, perm.unsqueeze(-1).expand_as(eta))
         pairs = torch.cat([torch.cat([s, eta], -1), torch.cat([s, shuffled], -1)], 1)  # one pass for both
-        joint, marginal = self.mine(pairs).squeeze(-1).split(s.shape[1], 1)
+        joint, marginal = self.mine(pairs, frozen=frozen).squeeze(-1).split(s.shape[1], 1)
         return joint.mean(1) - (torch.logsumexp(marginal, 1) - math.log(marginal.shape[1]))
+
+    def _latent(self, term: str, group: str, value: torch.Tensor) -> torch.Tensor:
+        """``value`` (phi's s or mu's eta) as the input of ``term``: live if :data:`ROUTES` sends the term
+        to the group that produced it, else detached."""
+        return value if group in ROUTES[term] else value.detach()
+
+    def _frozen(self, term: str, net: str) -> bool:
+        """Whether network ``net`` runs with constant parameters in ``term`` (not on its route)."""
+        return net not in ROUTES[term]
 
     def loss_terms(self, batch: Batch) -> dict[str, torch.Tensor]:
         """Every loss of one iteration, per member [M]: Algorithm 2's five terms, the environment
-        classifier's cross entropy and MINE's bound (both from the same forward pass)."""
+        classifier's cross entropy and MINE's bound, each computed so that its gradient reaches exactly
+        the parameter groups :data:`ROUTES` gives it (inputs from groups off the route detached,
+        networks off the route frozen). MINE's bound is one forward pass for two routes: T ascends it
+        ("mine") and phi and mu descend it weighted by ``w_mi`` ("mi"), through a gradient scale on T's inputs."""
         if self.energy_model is None:
             raise RuntimeError("ICIL needs the energy model of the expert observations (stage `ebm`)")
         cfg = self.config
@@ -130,21 +141,39 @@ class ICIL(Method):
         obs, actions, next_obs = batch.flat()
         s = self.phi(obs)
         eta = self.mu(batch.obs.reshape(m * e, b, *batch.obs.shape[3:])).reshape(m, e * b, -1)  # [M, E*b, R]
-        env_logits = self.c_s(s)
-        log_probs = env_logits - env_logits.logsumexp(-1, keepdim=True)
-        neg_entropy = (log_probs.exp() * log_probs).sum(-1).mean(1)
         env_ids = torch.arange(e, device=obs.device).repeat_interleave(b).expand(m, -1)
-        classifier = -log_probs.gather(-1, env_ids.unsqueeze(-1)).squeeze(-1)  # its cross entropy
+
+        def env_log_probs(term: str) -> torch.Tensor:
+            env_logits = self.c_s(self._latent(term, "phi", s), frozen=self._frozen(term, "c_s"))
+            return env_logits - env_logits.logsumexp(-1, keepdim=True)
+
+        log_probs = env_log_probs("inv")
+        neg_entropy = (log_probs.exp() * log_probs).sum(-1).mean(1)
+        classifier = -env_log_probs("classifier").gather(-1, env_ids.unsqueeze(-1)).squeeze(-1)  # its cross entropy
         onehot = F.one_hot(actions, self.task.n_actions).float()
-        dyn = (self._next_obs(s, eta, onehot) - next_obs).pow(2).reshape(m, e * b, -1).sum(-1).mean(1)
-        mi = self._mi(s, eta, self._permutation(e * b))
-        logits = self.policy(s)
+        dyn = (self._next_obs(self._latent("dyn", "phi", s), self._latent("dyn", "mu", eta), onehot, "dyn")
+               - next_obs).pow(2).reshape(m, e * b, -1).sum(-1).mean(1)
+        rep_scale = 0.0 if cfg.released_code else -cfg.w_mi  # the "mine" term is -mi: phi and mu get +w_mi * dmi
+        mi = self._mi(self._mi_input("phi", s, rep_scale), self._mi_input("mu", eta, rep_scale),
+                      self._permutation(e * b), frozen=self._frozen("mine", "mine"))
+        logits = self.policy(self._latent("pi", "phi", s), frozen=self._frozen("pi", "policy"))
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
+        gumbel = self.gumbel_noise(tuple(logits.shape[1:]))
         with torch.set_grad_enabled(not cfg.released_code):
-            sampled = straight_through_gumbel(logits, self.gumbel_noise(tuple(logits.shape[1:])), cfg.gumbel_temperature)
-            energy = self.energy_model(self._next_obs(s, eta, sampled, frozen=True)).mean(1)
+            energy_logits = self.policy(self._latent("energy", "phi", s), frozen=self._frozen("energy", "policy"))
+            sampled = straight_through_gumbel(energy_logits, gumbel, cfg.gumbel_temperature)
+            predicted = self._next_obs(self._latent("energy", "phi", s), self._latent("energy", "mu", eta), sampled,
+                                       "energy")
+            energy = self.energy_model(predicted).mean(1)
         return {"inv": neg_entropy, "dyn": dyn, "mi": mi, "pi": ce.reshape(m, -1).mean(1), "energy": energy,
                 "classifier": classifier.mean(1)}
+
+    def _mi_input(self, group: str, value: torch.Tensor, scale: float) -> torch.Tensor:
+        """s or eta as MINE's input: the "mi" term's gradient (``scale`` times T's) reaches the group if
+        :data:`ROUTES` sends "mi" to it."""
+        if group not in ROUTES["mi"] or scale == 0.0:
+            return value.detach()
+        return scale_gradient(value, scale)
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         metrics = self.compute_gradients(batch)
@@ -153,29 +182,36 @@ class ICIL(Method):
         return metrics
 
     def compute_gradients(self, batch: Batch) -> dict[str, torch.Tensor]:
-        """Set every parameter's ``.grad`` to the gradient of exactly its :data:`ROUTES` terms.
-
-        Two backward passes serve all routes: (1) inv + dyn + mi + pi with respect to phi, mu,
-        g_eta, g_s, psi and pi (each of these terms depends only on groups it is routed to);
-        (2) classifier - mi + energy with respect to c_s, T and pi (c_s sees only the classifier,
-        T only the MI bound, pi only the energy). The released-code variant keeps MI and energy
-        out of the representation and policy gradients.
-        """
+        """Set every parameter's ``.grad`` to the gradient of exactly its :data:`ROUTES` terms, in one
+        backward pass of ``w_inv inv + w_dyn dyn + w_pi pi + w_energy energy + classifier - mi`` (the
+        routes are in the forward graph, :meth:`loss_terms`). The released-code variant keeps MI and
+        energy out of the representation and policy gradients."""
         cfg = self.config
         terms = self.loss_terms(batch)
-        mi_for_rep = terms["mi"].detach() if cfg.released_code else terms["mi"]
-        representation = (cfg.w_inv * terms["inv"] + cfg.w_dyn * terms["dyn"] + cfg.w_mi * mi_for_rep
-                          + cfg.w_pi * terms["pi"]).sum()
-        adversaries = (terms["classifier"] - terms["mi"]).sum()
+        total = (cfg.w_inv * terms["inv"] + cfg.w_dyn * terms["dyn"] + cfg.w_pi * terms["pi"]
+                 + terms["classifier"] - terms["mi"])
         if terms["energy"].requires_grad:
-            adversaries = adversaries + cfg.w_energy * terms["energy"].sum()
-        first, second = self.first_pass, self.second_pass
-        grads_first = torch.autograd.grad(representation, first, retain_graph=True, allow_unused=True)
-        grads_second = torch.autograd.grad(adversaries, second, allow_unused=True)
-        for p in first + second:
+            total = total + cfg.w_energy * terms["energy"]
+        for p in self.parameters():
             p.grad = None
-        for p, g in [*zip(first, grads_first), *zip(second, grads_second)]:
-            if g is not None:
-                p.grad = g if p.grad is None else p.grad + g
+        total.sum().backward()
         loss = sum(getattr(cfg, f"w_{k}") * terms[k] for k in ("inv", "dyn", "mi", "pi", "energy"))
         return {**{k: v.detach() for k, v in terms.items()}, "loss": loss.detach()}
+
+
+class _ScaleGradient(torch.autograd.Function):
+    """Identity forward; the backward multiplies the gradient by ``scale``."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, scale: float) -> torch.Tensor:
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return grad * ctx.scale, None
+
+
+def scale_gradient(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """``x`` whose gradient is multiplied by ``scale`` on the way back."""
+    return _ScaleGradient.apply(x, scale)
