@@ -287,7 +287,9 @@ stages:
       - runs/noise/${item.n_noise}/eval/${item.method}.csv
 
   report:
-    cmd: python stages/report.py --eval runs/eval --noise runs/noise --ebm runs/ebm --experts data/experts --out reports
+    cmd: >-
+      python stages/report.py --eval runs/eval --noise runs/noise --ebm runs/ebm --train runs/train
+      --experts data/experts --out reports
     deps:
       - stages/report.py
       - src/icil/figures.py
@@ -295,6 +297,7 @@ stages:
       - runs/eval
       - runs/noise
       - runs/ebm
+      - runs/train
       - data/experts
     params:
       - report

@@ -57,8 +57,31 @@ def ebm_rows(folder: Path, envs: list[str]) -> list[dict]:
     return rows
 
 
+def energy_term_rows(train: Path, envs: list[str], methods: list[str], scaled: pd.DataFrame) -> list[dict]:
+    """Per task and ICIL variant trained there (methods whose members.csv has the energy diagnostics): how
+    often the energy term prefers the expert's action, its action gap against its spread, and the
+    variant's mean scaled test return."""
+    rows = []
+    for env in envs:
+        for method in methods:
+            path = train / env / method / "members.csv"
+            if not path.exists():
+                continue
+            table = pd.read_csv(path)
+            if "energy_prefers_expert" not in table:
+                continue
+            ok = ~table.failed.astype(bool)
+            test = scaled[(scaled.env == env) & (scaled.method == method) & (scaled.split == "test")]
+            rows.append({"env": env, "method": method, "prefers": float(table.energy_prefers_expert[ok].mean()),
+                         "prefers_min": float(table.energy_prefers_expert[ok].min()),
+                         "prefers_max": float(table.energy_prefers_expert[ok].max()),
+                         "gap_over_spread": float((table.energy_action_gap / table.energy_spread)[ok].mean()),
+                         "test_return": float(test.scaled_return.mean()) if len(test) else float("nan")})
+    return rows
+
+
 def main() -> None:
-    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "experts", "out")
+    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "train", "experts", "out")
     params = setup(args.params, args.set)
     cfg, grid, studies = params.report, params.grid, params.studies
     boot = {"n_boot": cfg.n_boot, "confidence": cfg.confidence, "seed": cfg.seed}
@@ -85,7 +108,11 @@ def main() -> None:
                       + "\n\n## Every method against ICIL\n\n" + figures.comparison_markdown(df, "icil", **boot) + "\n")
     atomic_write_text(out / "ebm_diagnostics.md", "# Energy models of the expert observations\n\n"
                       "Mean energy over every member (lower = more expert-like).\n\n"
-                      + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs)) + "\n")
+                      + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs))
+                      + "\n\n## What the energy term can teach ICIL\n\n"
+                      + figures.energy_term_markdown(energy_term_rows(
+                          Path(args.train), grid.envs, ["icil", *studies.ablation_methods],
+                          pd.concat([df, ablation_df], ignore_index=True))) + "\n")
     write_json(out / "metrics.json", figures.summary_metrics(df, **boot))
     with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},
                    params.tracking.experiment_prefix) as tracker:

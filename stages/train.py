@@ -44,6 +44,7 @@ def main() -> None:
             "n_traj": [m.n_traj for m in members], "repetition": [m.repetition for m in members],
             "seed": [m.seed for m in members], "failed": result.failed, "failed_at": result.failed_at,
             **{f"final_{k}": v[-1] for k, v in result.history.items()},
+            **result.diagnostics,
         })
         with atomic_dir(Path(args.out)) as tmp:
             save_checkpoint(tmp / "model.pt", args.method, args.env, task, result)

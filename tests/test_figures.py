@@ -201,3 +201,14 @@ def test_paired_differences_pair_members_and_drop_failed_pairs(df: pd.DataFrame)
         assert 0.0 < diffs.loc[env, "lo"] < diffs.loc[env, "diff"] < diffs.loc[env, "hi"]
     table = figures.comparison_markdown(df, "bc_irm", n_boot=N_BOOT)
     assert table.count("| BC-IRM higher |") == 2
+
+
+def test_energy_term_markdown_lists_each_variant() -> None:
+    from icil import figures
+
+    rows = [{"env": "cartpole", "method": "icil", "prefers": 0.31, "prefers_min": 0.27, "prefers_max": 0.38,
+             "gap_over_spread": 0.004, "test_return": 0.5},
+            {"env": "cartpole", "method": "icil_no_energy", "prefers": 0.5, "prefers_min": 0.4, "prefers_max": 0.6,
+             "gap_over_spread": 0.01, "test_return": float("nan")}]
+    text = figures.energy_term_markdown(rows)
+    assert "0.310 [0.270, 0.380]" in text and "icil_no_energy" in text and "n/a" in text

@@ -122,3 +122,21 @@ def test_the_gradient_routes_are_built_from_routes(term: str, route: tuple[str, 
     weights = {f"w_{t}": float(t == term) for t in TERMS}
     method = icil(TaskSpec(7, 2, 2), [1, 2], **weights)
     assert updated_groups(method, batch) == set(route) | OWN
+
+
+def test_diagnostics_say_how_often_the_energy_prefers_the_expert(batch: Batch) -> None:
+    method = icil(TaskSpec(7, 2, 2), [1, 2])
+    diag = method.diagnostics(batch)
+    assert set(diag) == {"energy_prefers_expert", "energy_action_gap", "energy_spread"}
+    assert all(v.shape == (2,) for v in diag.values())
+    assert ((diag["energy_prefers_expert"] >= 0) & (diag["energy_prefers_expert"] <= 1)).all()
+    assert (diag["energy_action_gap"] > 0).all() and (diag["energy_spread"] > 0).all()
+    # by hand for member 0: the expert's action has the lowest predicted-next-observation energy
+    m, e, b = batch.actions.shape
+    obs, actions, _ = batch.flat()
+    with torch.no_grad():
+        s = method.phi(obs)
+        eta = method.mu(batch.obs.reshape(m * e, b, 7)).reshape(m, e * b, -1)
+        energies = torch.stack([method.energy_model(method._next_obs(
+            s, eta, F.one_hot(torch.full_like(actions, a), 2).float(), "energy")) for a in range(2)], -1)
+    assert torch.allclose(diag["energy_prefers_expert"], (energies.argmin(-1) == actions).float().mean(1))

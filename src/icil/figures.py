@@ -294,6 +294,21 @@ def ebm_markdown(rows: list[dict]) -> str:
     return "\n".join(_markdown_table(header, body))
 
 
+def energy_term_markdown(rows: list[dict]) -> str:
+    """For each trained ICIL variant: how often the lowest-energy predicted next observation is the
+    expert's action's (chance = 1 / number of actions), the energy's action gap against its spread, and
+    the variant's mean scaled test return (compare ICIL with ICIL without the energy term)."""
+    header = ["Environment", "Method", "energy prefers the expert's action (mean [min, max] over members)",
+              "action gap / energy spread", "scaled test return"]
+    body = [[env_label(r["env"]), r["method"], f"{r['prefers']:.3f} [{r['prefers_min']:.3f}, {r['prefers_max']:.3f}]",
+             f"{r['gap_over_spread']:.4f}", "n/a" if math.isnan(r["test_return"]) else f"{r['test_return']:.3f}"]
+            for r in rows]
+    note = ("On each member's own demonstrations (up to 256 transitions per training environment), after training: "
+            "for every action the energy model scores the next observation ICIL's dynamics predict. A gap far "
+            "below the spread means the energy barely tells the actions apart.")
+    return note + "\n\n" + "\n".join(_markdown_table(header, body))
+
+
 def _pm(mean: float, std: float) -> str:
     """``mean ± std`` with two decimals."""
     return f"{mean:.2f} ± {std:.2f}"

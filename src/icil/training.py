@@ -46,6 +46,8 @@ class TrainResult:
     failed_at: np.ndarray
     wall_seconds: float
     members: list[Member] = field(default_factory=list)
+    diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
+    """The method's per-member diagnostics after training (:meth:`Method.diagnostics`), arrays [M]."""
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
             if ok.any():
                 bar.set_postfix(loss=f"{history['loss'][-1][ok].mean():.4f}")
     bar.close()
+    diagnostics = {k: v.double().cpu().numpy() for k, v in method.diagnostics(sampler.diagnostic_batch()).items()}
     return TrainResult(
         state_dict={k: v.detach().cpu().clone() for k, v in method.state_dict().items()},
         history={k: np.stack(v) for k, v in history.items()},
@@ -114,6 +117,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
         failed_at=failed_at,
         wall_seconds=time.perf_counter() - start,
         members=list(job.members),
+        diagnostics=diagnostics,
     )
 
 
@@ -146,6 +150,7 @@ def merge_results(parts: list[TrainResult]) -> TrainResult:
         failed_at=np.concatenate([p.failed_at for p in parts]),
         wall_seconds=max(p.wall_seconds for p in parts),
         members=[m for p in parts for m in p.members],
+        diagnostics={k: np.concatenate([p.diagnostics[k] for p in parts]) for k in parts[0].diagnostics},
     )
 
 

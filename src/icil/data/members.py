@@ -125,6 +125,17 @@ class MinibatchSampler:
                           data.next_obs.index_select(0, index).reshape(*chunk.shape, *shape) if self.with_next else None)
         self._gathered_from, self._gathered_to = self._pos, self._pos + len(chunk)
 
+    def diagnostic_batch(self, per_env: int = 256) -> Batch:
+        """Each member's first ``per_env`` transitions of every training environment (fewer where the
+        smallest member has fewer), a fixed batch for after-training diagnostics."""
+        data = self.data
+        n = int(min(per_env, int(data.counts.min())))
+        index = (data.start.unsqueeze(-1) + torch.arange(n)).reshape(-1).to(data.obs.device)  # [M*E*n]
+        shape = (*data.start.shape, n)
+        return Batch(data.obs.index_select(0, index).reshape(*shape, *data.obs.shape[1:]),
+                     data.actions.index_select(0, index).reshape(shape),
+                     data.next_obs.index_select(0, index).reshape(*shape, *data.obs.shape[1:]))
+
     def sample(self) -> Batch:
         if self._pos == INDEX_CHUNK:
             self._refill()

@@ -170,6 +170,11 @@ class Method(nn.Module, ABC):
         u = self.member_draws(torch.rand, shape)
         return -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
 
+    def diagnostics(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """Per-member [M] diagnostics of the trained members on ``batch`` (their own demonstrations);
+        none by default."""
+        return {}
+
     @torch.inference_mode()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """Greedy actions: obs [M, B, *obs_shape] -> int64 [M, B]."""

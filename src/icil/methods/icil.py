@@ -175,6 +175,26 @@ class ICIL(Method):
             return value.detach()
         return scale_gradient(value, scale)
 
+    @torch.inference_mode()
+    def diagnostics(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """What the energy term can teach, per member [M], on its own demonstrations: for every action a,
+        the energy of the next observation predicted under a (psi(g_s(s, a), g_eta(eta, a))).
+        ``energy_prefers_expert``: how often the lowest-energy action is the expert's; ``energy_action_gap``:
+        the mean spread (max - min over actions) of those energies, and ``energy_spread``: their standard
+        deviation over the samples, for scale (a gap far below it: the energy barely tells actions apart)."""
+        m, e, b = batch.actions.shape
+        obs, actions, _ = batch.flat()
+        s = self.phi(obs)
+        eta = self.mu(batch.obs.reshape(m * e, b, *batch.obs.shape[3:])).reshape(m, e * b, -1)
+        energies = []
+        for a in range(self.task.n_actions):
+            onehot = F.one_hot(torch.full_like(actions, a), self.task.n_actions).float()
+            energies.append(self.energy_model(self._next_obs(s, eta, onehot, "energy")))
+        by_action = torch.stack(energies, -1)  # [M, E*b, A]
+        return {"energy_prefers_expert": (by_action.argmin(-1) == actions).float().mean(1),
+                "energy_action_gap": (by_action.amax(-1) - by_action.amin(-1)).mean(1),
+                "energy_spread": by_action.reshape(m, -1).std(1)}
+
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
         metrics = self.compute_gradients(batch)
         for opt in self.optimisers():
