@@ -25,8 +25,11 @@ repro: install
 test: install
 	pytest
 
-ui: install
-	mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+UI_HOST ?= 127.0.0.1
+UI_PORT ?= 5000
+
+ui: install  # make ui UI_PORT=5001 (UI_HOST=0.0.0.0 to serve beyond this machine)
+	mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host $(UI_HOST) --port $(UI_PORT)
 
 bench: install
 	python benchmarks/train_throughput.py

@@ -42,6 +42,12 @@ def test_repository_params_are_valid() -> None:
     (lambda d: d["demos"].update(trajectories_per_env=50), "demos.trajectories_per_env"),
     (lambda d: d["evaluate"].update(test_episodes=0), "evaluate.test_episodes"),
     (lambda d: d["spurious"].update(n_noise=-1), "spurious.n_noise"),
+    (lambda d: d["train"].update(learning_rate=float("inf")), "train.learning_rate"),
+    (lambda d: d["spurious"].update(train_factors=[1.0, float("nan")]), "spurious.train_factors[1]"),
+    (lambda d: d["experts"]["agents"]["cartpole"]["hyperparams"].update(learning_rate=float("nan")),
+     "experts.agents.cartpole.hyperparams.learning_rate"),
+    (lambda d: d["runtime"].update(operators="fast"), "runtime.operators"),
+    (lambda d: d["runtime"].update(device="tpu"), "runtime.device"),
 ])
 def test_bad_params_name_the_key(tmp_path: Path, edit, key: str) -> None:
     path = write_params(tmp_path, edit)

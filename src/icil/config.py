@@ -8,6 +8,7 @@ out-of-range value raises :class:`ConfigError` naming the key, before any work i
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -339,6 +340,12 @@ class TrackingConfig:
 
 
 def _check_value(path: str, value: Any, meta: dict[str, Any]) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"params.yaml key '{path}': {value!r} is not a finite number")
+    if isinstance(value, list):
+        for i, item in enumerate(value):
+            if isinstance(item, float) and not math.isfinite(item):
+                raise ConfigError(f"params.yaml key '{path}[{i}]': {item!r} is not a finite number")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"params.yaml key '{path}': {value!r} is not one of {list(choices)}")
@@ -363,6 +370,7 @@ def validate(obj: Any, path: str) -> None:
             validate(value, f"{path}.{f.name}")
     elif isinstance(obj, dict):
         for k, v in obj.items():
+            _check_value(f"{path}.{k}", v, {})
             validate(v, f"{path}.{k}")
 
 
