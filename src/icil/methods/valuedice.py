@@ -106,7 +106,8 @@ class ValueDICE(RiskMethod):
         states = torch.cat([obs, next_obs], 2).reshape(m, 2 * e * b, *shape)  # interpolated states equal s
         states.requires_grad_(True)
         mixed_actions.requires_grad_(True)
-        grad_s, grad_a = torch.autograd.grad(self.nu(states, mixed_actions).sum(), [states, mixed_actions], create_graph=True)
+        nu = self.nu(states, mixed_actions, twice_differentiable=True)
+        grad_s, grad_a = torch.autograd.grad(nu.sum(), [states, mixed_actions], create_graph=True)
         sq = grad_s.pow(2).reshape(m, 2 * e * b, -1).sum(-1) + grad_a.pow(2).sum(-1)
         return (sq.sqrt() - 1.0).pow(2).mean(-1)
 

@@ -209,9 +209,12 @@ def _route(x, weights, biases, grads):
             *[next(grads) if t.requires_grad else None for t in (*weights, *biases)])
 
 
-def member_mlp(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor], activation: str) -> torch.Tensor:
+def member_mlp(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor], activation: str,
+               twice_differentiable: bool = False) -> torch.Tensor:
     """``act(x @ W_l + b_l)`` layer by layer, the last linear, with our operators where they apply
-    (:func:`applies`), torch's otherwise. x [G, N, K], W_l [G, K_l, H_l], b_l [G, 1, H_l] -> [G, N, H_L]."""
-    if applies(x, activation):
+    (:func:`applies`), torch's otherwise. x [G, N, K], W_l [G, K_l, H_l], b_l [G, 1, H_l] -> [G, N, H_L].
+    ``twice_differentiable``: the caller differentiates a gradient of the output again (a gradient
+    penalty), which torch's operators do natively; ours would recompute them for it."""
+    if applies(x, activation) and not twice_differentiable:
         return _MemberMLP.apply(x, activation, len(weights), *weights, *biases)
     return reference_mlp(x, weights, biases, activation)

@@ -94,9 +94,10 @@ class BatchedMLP(nn.Module):
         self.out_dim = out_dim
         self.activation = activation
 
-    def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
-        """``frozen``: the parameters as constants (no gradient reaches them; gradients still flow to x)."""
+    def forward(self, x: torch.Tensor, frozen: bool = False, twice_differentiable: bool = False) -> torch.Tensor:
+        """``frozen``: the parameters as constants (no gradient reaches them; gradients still flow to x).
+        ``twice_differentiable``: see :func:`icil.nn.accel.member_mlp`."""
         weights, biases = zip(*(layer.matrices() for layer in self.linears))
         if frozen:
             weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
-        return accel.member_mlp(x, list(weights), list(biases), self.activation)
+        return accel.member_mlp(x, list(weights), list(biases), self.activation, twice_differentiable)

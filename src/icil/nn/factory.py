@@ -104,15 +104,17 @@ class MemberNetwork(nn.Module):
             self.decoder = DeconvDecoder(decoder.start, decoder.channels, decoder.kernels, decoder.strides,
                                          out_shape[0], decoder.activation, copy_generators)
 
-    def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None, frozen: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None, frozen: bool = False,
+                twice_differentiable: bool = False) -> torch.Tensor:
         """``frozen``: the parameters as constants (gradients reach the inputs only), for a loss term that
-        must not update this network; it then skips their gradients' arithmetic."""
+        must not update this network; it then skips their gradients' arithmetic. ``twice_differentiable``:
+        a gradient of the output will be differentiated again (:func:`icil.nn.accel.member_mlp`)."""
         g, b = x.shape[:2]
         with _frozen(self, frozen):
             v = self.encoder(x) if self.encoder is not None else x.reshape(g, b, -1)
             if extra is not None:
                 v = torch.cat([v, extra], -1)
-            v = self.mlp(v, frozen)
+            v = self.mlp(v, frozen, twice_differentiable)
             if self.decoder is not None:
                 return self.decoder(v)
         return v.reshape(g, b, *self.out_shape)
