@@ -20,6 +20,9 @@ from typing import Any, Protocol
 import numpy as np
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+# A tracking server that does not answer must cost seconds, not minutes of retries.
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 
 
 class Tracker(Protocol):
@@ -145,30 +148,89 @@ class MlflowTracker:
             self.client.set_terminated(rid, status=status)
 
 
+class _Guarded:
+    """A tracker whose calls never fail the stage: the first error warns once (naming the store and
+    ``tracking.enabled: false``) and turns tracking off for the rest of the stage."""
+
+    def __init__(self, inner: Tracker, uri: str):
+        self.inner: Tracker = inner
+        self.uri = uri
+
+    def _call(self, name: str, *args: Any, **kwargs: Any) -> None:
+        try:
+            getattr(self.inner, name)(*args, **kwargs)
+        except Exception as err:  # MLflow raises many types (HTTP, SQL, file system); none may stop the science
+            tracking_off(self.uri, err)
+            self.inner = NullTracker()
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        self._call("log_params", params)
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        self._call("log_metrics", metrics, step)
+
+    def log_artifact(self, path: Path) -> None:
+        self._call("log_artifact", path)
+
+    def log_children(self, children: list[ChildRun]) -> None:
+        self._call("log_children", children)
+
+
+def tracking_off(uri: str, err: BaseException) -> None:
+    """Warn that this stage stops logging to ``uri`` (its outputs are unaffected)."""
+    import warnings
+
+    first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+    warnings.warn(f"icil: MLflow tracking at {uri} failed ({type(err).__name__}: {first[:300]}); this stage goes on "
+                  "without tracking (its outputs are unaffected; tracking.enabled: false turns tracking off)",
+                  stacklevel=3)
+
+
 @contextmanager
 def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mapping[str, str],
               prefix: str = "icil") -> Iterator[Tracker]:
-    """A parent run for one stage instance (or a :class:`NullTracker` when disabled)."""
+    """A parent run for one stage instance (or a :class:`NullTracker` when disabled). Tracking never
+    fails the stage: a store that cannot be reached, read or written turns it off with one warning."""
     if not enabled:
         yield NullTracker()
         return
+    uri = default_tracking_uri(root)
+    try:
+        client, run_id, experiment_id, base = _open_run(uri, root, family, run_name, tags, prefix)
+    except Exception as err:  # see _Guarded
+        tracking_off(uri, err)
+        yield NullTracker()
+        return
+    tracker = _Guarded(MlflowTracker(client, run_id, experiment_id, base), uri)
+    try:
+        yield tracker
+    except BaseException:
+        _terminate(tracker, client, run_id, "FAILED")
+        raise
+    _terminate(tracker, client, run_id, "FINISHED")
+
+
+def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[str, str],
+              prefix: str) -> tuple[Any, str, str, dict[str, str]]:
     from mlflow.tracking import MlflowClient
 
-    uri = default_tracking_uri(root)
+    from icil.nn.device import stage_provenance
+
     client = MlflowClient(tracking_uri=uri)
     name = f"{prefix}/{family}"
     exp = client.get_experiment_by_name(name)
     experiment_id = exp.experiment_id if exp else client.create_experiment(name)
-    from icil.nn.device import stage_provenance
-
     base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
             "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"),
             **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
     run = client.create_run(experiment_id, tags={**base, "mlflow.runName": run_name})
-    tracker = MlflowTracker(client, run.info.run_id, experiment_id, base)
+    return client, run.info.run_id, experiment_id, base
+
+
+def _terminate(tracker: _Guarded, client: Any, run_id: str, status: str) -> None:
+    if isinstance(tracker.inner, NullTracker):
+        return
     try:
-        yield tracker
-    except BaseException:
-        client.set_terminated(run.info.run_id, status="FAILED")
-        raise
-    client.set_terminated(run.info.run_id, status="FINISHED")
+        client.set_terminated(run_id, status=status)
+    except Exception as err:  # see _Guarded
+        tracking_off(tracker.uri, err)

@@ -1,0 +1,33 @@
+"""Tracking never fails the science: an unreachable or broken store warns once and the stage goes on."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from icil.tracking import NullTracker, stage_run
+
+
+def test_an_unreachable_server_warns_and_the_stage_goes_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")  # nothing listens on the discard port
+    start = time.perf_counter()
+    with pytest.warns(UserWarning, match=r"127\.0\.0\.1:9.*tracking\.enabled: false"):
+        with stage_run(True, tmp_path, "train", "train@x", {}) as tracker:
+            tracker.log_metrics({"a": 1.0})
+            done = True
+    assert done and isinstance(tracker, NullTracker)
+    assert time.perf_counter() - start < 60
+
+
+def test_a_store_that_breaks_mid_stage_warns_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    with pytest.warns(UserWarning) as caught:
+        with stage_run(True, tmp_path, "train", "train@x", {}) as tracker:
+            tracker.log_metrics({"a": 1.0})
+            tracker.inner.client.log_batch = lambda *a, **k: (_ for _ in ()).throw(OSError("disk gone"))
+            tracker.log_metrics({"b": 2.0})
+            tracker.log_params({"c": 3})
+    messages = [str(w.message) for w in caught if "MLflow tracking" in str(w.message)]
+    assert len(messages) == 1 and "disk gone" in messages[0]
