@@ -177,3 +177,14 @@ def test_one_training_step_agrees_across_operators(ours, name: str) -> None:
     assert close(loss_ours, loss_torch)
     for key, value in grads_ours.items():
         assert float((value - grads_torch[key]).abs().max()) <= 1e-4 * max(1e-2, float(grads_torch[key].abs().max())), key
+
+
+def test_a_stale_build_lock_is_cleared(tmp_path: Path) -> None:
+    """A killed build leaves torch's lock file; an old one is removed (with a warning) instead of waited on."""
+    lock = tmp_path / "lock"
+    lock.write_text("")
+    old = __import__("time").time() - accel.STALE_LOCK_SECONDS - 5
+    os.utime(lock, (old, old))
+    with pytest.warns(UserWarning, match="stale build lock"):
+        accel._clear_stale_lock(lock)
+    assert not lock.exists()

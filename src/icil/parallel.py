@@ -47,5 +47,22 @@ def map_in_processes(fn: Callable[[Any, int], R], jobs: Sequence[Any], workers: 
     with contextlib.ExitStack() as stack:
         if huge_pages:
             stack.enter_context(huge_pages_for_workers())
-        pool = stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn")))
+        pool = stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn"),
+                                                       initializer=die_with_parent))
         return list(pool.map(fn, jobs, positions))
+
+
+PR_SET_PDEATHSIG = 1
+SIGKILL = 9
+
+
+def die_with_parent() -> None:
+    """Have the kernel kill this worker when the stage's process dies, by any signal (Linux's
+    PR_SET_PDEATHSIG), so that no worker outlives its stage; elsewhere a no-op."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None or not hasattr(ctypes.CDLL(name), "prctl"):
+        return
+    ctypes.CDLL(name).prctl(PR_SET_PDEATHSIG, SIGKILL, 0, 0, 0)
