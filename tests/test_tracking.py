@@ -31,3 +31,31 @@ def test_a_store_that_breaks_mid_stage_warns_once(tmp_path: Path, monkeypatch: p
             tracker.log_params({"c": 3})
     messages = [str(w.message) for w in caught if "MLflow tracking" in str(w.message)]
     assert len(messages) == 1 and "disk gone" in messages[0]
+
+
+def test_a_killed_stages_run_is_marked_killed_next_time(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A stage process that died (SIGKILL) left its parent run RUNNING; the next stage marks it KILLED."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    code = ("import os, signal\n"
+            "from pathlib import Path\n"
+            "from icil.tracking import stage_run\n"
+            f"with stage_run(True, Path({str(tmp_path)!r}), 'train', 'train@dies', {{}}):\n"
+            "    os.kill(os.getpid(), signal.SIGKILL)\n")
+    proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MLFLOW_TRACKING_URI": uri})
+    assert proc.returncode == -signal.SIGKILL
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("icil/train")
+    (dead,) = client.search_runs([exp.experiment_id])
+    assert dead.info.status == "RUNNING"
+    with stage_run(True, tmp_path, "train", "train@next", {}):
+        pass
+    statuses = {r.data.tags["mlflow.runName"]: r.info.status for r in client.search_runs([exp.experiment_id])}
+    assert statuses == {"train@dies": "KILLED", "train@next": "FINISHED"}

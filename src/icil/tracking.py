@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import socket
 import subprocess
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -223,8 +224,33 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
     base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
             "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"),
             **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
-    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": run_name})
+    mark_dead_runs_killed(client, experiment_id)
+    owner = {"run.host": socket.gethostname(), "run.pid": str(os.getpid())}
+    run = client.create_run(experiment_id, tags={**base, **owner, "mlflow.runName": run_name})
     return client, run.info.run_id, experiment_id, base
+
+
+def mark_dead_runs_killed(client: Any, experiment_id: str) -> None:
+    """Parent runs of this experiment still RUNNING whose stage process (on this host) is gone were killed:
+    mark them so (MLflow's KILLED), so that no run stays RUNNING forever."""
+    host = socket.gethostname()
+    runs = client.search_runs([experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
+    for run in runs:
+        tags = run.data.tags
+        if tags.get("run.host") != host or not tags.get("run.pid", "").isdigit():
+            continue
+        if not _process_alive(int(tags["run.pid"])):
+            client.set_terminated(run.info.run_id, status="KILLED")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _terminate(tracker: _Guarded, client: Any, run_id: str, status: str) -> None:
