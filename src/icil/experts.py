@@ -263,6 +263,92 @@ def train_expert(
     )
 
 
+SAFE_GLOBALS = frozenset({
+    ("numpy", "dtype"), ("numpy", "ndarray"),
+    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"), ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.numeric", "_frombuffer"), ("numpy.core.numeric", "_frombuffer"),
+    ("numpy.random._pickle", "__generator_ctor"), ("numpy.random._pickle", "__bit_generator_ctor"),
+    ("numpy.random._pickle", "__randomstate_ctor"), ("numpy.random._pcg64", "PCG64"),
+    ("numpy.random._mt19937", "MT19937"), ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
+    ("numpy.random.bit_generator", "SeedSequence"), ("numpy.random._generator", "Generator"),
+    ("gymnasium.spaces.box", "Box"), ("gymnasium.spaces.discrete", "Discrete"),
+    ("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"),
+    ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
+    ("collections", "OrderedDict"),
+    ("torch.nn.modules.activation", "ReLU"), ("torch.nn.modules.activation", "Tanh"),
+})
+"""What an expert's files may hold: arrays, spaces, normalisation statistics. Unpickling anything else
+could run code that a crafted file carries, so it is refused."""
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in SAFE_GLOBALS:
+            raise pickle.UnpicklingError(f"refusing to load {module}.{name} (not an array, space or statistics)")
+        return super().find_class(module, name)
+
+
+def safe_unpickle(handle: Any) -> Any:
+    """``pickle.load`` restricted to :data:`SAFE_GLOBALS`."""
+    return _SafeUnpickler(handle).load()
+
+
+UNPICKLED_DATA = ("observation_space", "action_space", "_last_obs", "_last_episode_starts", "_last_original_obs",
+                  "policy_kwargs")
+"""Entries of an SB3 zip's ``data`` that are read with :func:`safe_unpickle`."""
+TRAINING_ONLY_DATA = ("learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule", "train_freq",
+                      "rollout_buffer_class", "replay_buffer_class", "rollout_buffer_kwargs", "replay_buffer_kwargs",
+                      "action_noise")
+"""Entries only training reads (schedules, buffers): not unpickled at all; acting does not use them."""
+
+
+def _zero_schedule(progress_remaining: float) -> float:
+    """A schedule for a model that will only act (its optimiser never steps)."""
+    return 0.0
+
+
+def _training_only_placeholder(key: str) -> Any:
+    """What stands in for a training-only entry: a schedule, a train frequency, or the buffer defaults."""
+    from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+    if key == "train_freq":
+        return TrainFreq(1, TrainFrequencyUnit.STEP)
+    if key in ("learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule"):
+        return _zero_schedule
+    return None
+
+
+def safe_custom_objects(model_path: Path, algo: type[BaseAlgorithm]) -> dict[str, Any]:
+    """SB3's ``custom_objects`` for ``model_path`` such that loading unpickles no foreign object: the
+    policy class is the algorithm's own, spaces and arrays go through :func:`safe_unpickle`, training-only
+    entries are left out; any other serialized entry is refused (ValueError naming the file and entry)."""
+    import base64
+    import io
+
+    with zipfile.ZipFile(model_path) as archive:
+        data = json.loads(archive.read("data"))
+    policy = {DQN: "stable_baselines3.dqn.policies.DQNPolicy", PPO: "stable_baselines3.common.policies.ActorCriticPolicy"}
+    objects: dict[str, Any] = {}
+    for key, item in data.items():
+        if not (isinstance(item, dict) and ":serialized:" in item):
+            continue
+        if key == "policy_class":
+            objects[key] = algo.policy_aliases["MlpPolicy"]
+            if f"{item.get('__module__')}.{objects[key].__name__}" != policy[algo]:
+                raise ValueError(f"{model_path}: policy {item.get('__module__')} is not {policy[algo]}")
+        elif key in TRAINING_ONLY_DATA:
+            objects[key] = _training_only_placeholder(key)
+        elif key in UNPICKLED_DATA:
+            try:
+                objects[key] = safe_unpickle(io.BytesIO(base64.b64decode(item[":serialized:"])))
+            except Exception as err:
+                raise ValueError(f"{model_path}: entry {key!r} could not be read safely ({err})") from None
+        else:
+            raise ValueError(f"{model_path}: entry {key!r} would need arbitrary unpickling; refused")
+    return objects
+
+
 def _detect_algo(model_path: Path) -> type[BaseAlgorithm]:
     """Read the policy class module from an SB3 zip's `data` entry -> DQN or PPO."""
     try:
@@ -299,8 +385,9 @@ class ExpertPolicy:
         if not model_path.is_file():
             raise FileNotFoundError(f"expert model not found: {model_path}")
         algo = _detect_algo(model_path)
+        custom_objects = safe_custom_objects(model_path, algo)
         try:
-            model = algo.load(model_path, device="cpu")
+            model = algo.load(model_path, device="cpu", custom_objects=custom_objects)
         except Exception as err:
             raise ValueError(f"{model_path}: could not load as {algo.__name__} ({err})") from err
         vecnormalize = None
@@ -310,7 +397,7 @@ class ExpertPolicy:
                 raise FileNotFoundError(f"VecNormalize statistics not found: {vecnormalize_path}")
             try:
                 with vecnormalize_path.open("rb") as handle:
-                    vecnormalize = pickle.load(handle)
+                    vecnormalize = safe_unpickle(handle)
             except Exception as err:
                 raise ValueError(f"{vecnormalize_path}: not a readable VecNormalize pickle ({err})") from err
             if not isinstance(vecnormalize, VecNormalize):
