@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from icil.data import demos as demo_io
-from icil.ebm import fit_parallel, pooled_observations, save_energy
+from icil.ebm import NonFiniteEnergyError, fit_parallel, pooled_observations, save_energy
 from icil.seeding import member_seed
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
 from icil.tracking import ChildRun, flatten, stage_run
@@ -31,8 +31,11 @@ def main() -> None:
     with stage_run(params.tracking.enabled, repo_root(), "ebm", f"ebm@{args.env}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm": cfg, "n_members": len(members)}))
-        fit = fit_parallel(data, counts, cfg, [m.seed for m in members], params.runtime.n_workers(),
-                           params.runtime.progress, args.env, params.runtime.device)
+        try:
+            fit = fit_parallel(data, counts, cfg, [m.seed for m in members], params.runtime.n_workers(),
+                               params.runtime.progress, args.env, params.runtime.device)
+        except NonFiniteEnergyError as err:
+            raise SystemExit(f"error: {err}") from None
         history, diag = fit.history, fit.diagnostics
         summary = {k: float(np.mean(v)) for k, v in diag.items()}
         with atomic_dir(Path(args.out)) as tmp:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from icil.ebm import fit_parallel, save_energy
+from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
 from icil.mimic.experiment import ENV, members, pooled_rows
 from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, write_json
 from icil.tracking import ChildRun, flatten, stage_run
@@ -27,8 +27,11 @@ def main() -> None:
     with stage_run(params.tracking.enabled, repo_root(), "mimic_ebm", "mimic_ebm", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm_mimic": cfg, "n_members": len(group)}))
-        fit = fit_parallel(data, counts, cfg, [m.seed for m in group], params.runtime.n_workers(),
-                           params.runtime.progress, ENV, params.runtime.device)
+        try:
+            fit = fit_parallel(data, counts, cfg, [m.seed for m in group], params.runtime.n_workers(),
+                               params.runtime.progress, ENV, params.runtime.device)
+        except NonFiniteEnergyError as err:
+            raise SystemExit(f"error: {err}") from None
         summary = {k: float(np.mean(v)) for k, v in fit.diagnostics.items()}
         with atomic_dir(Path(args.out)) as tmp:
             save_energy(tmp / "model.pt", ENV, group, cfg, demos.obs_dim, fit.state_dict)

@@ -92,3 +92,15 @@ def test_worker_split_does_not_change_results(cartpole_demos: Path) -> None:
         assert torch.equal(value, split.state_dict[key]), key
     for key, value in single.diagnostics.items():
         np.testing.assert_array_equal(value, split.diagnostics[key])
+
+
+def test_a_diverging_energy_model_stops_naming_the_member() -> None:
+    """A learning rate far too large makes the energies non-finite: the fit stops, naming seed and iteration."""
+    from icil.config import EBMConfig
+    from icil.ebm import NonFiniteEnergyError, PCDTrainer
+
+    data = torch.randn(2, 40, 5, generator=torch.Generator().manual_seed(0))
+    cfg = EBMConfig(iterations=50, langevin_steps=5, buffer_size=100, learning_rate=1e30, grad_clip=0.0)
+    trainer = PCDTrainer(data, torch.tensor([40, 30]), cfg, [7, 8])
+    with pytest.raises(NonFiniteEnergyError, match=r"seed (7|8) became non-finite at iteration \d+.*ebm.learning_rate"):
+        trainer.train(label="cartpole")

@@ -79,6 +79,10 @@ class EBMHistory:
     energy_neg: torch.Tensor
 
 
+class NonFiniteEnergyError(RuntimeError):
+    """A member's energy model diverged (NaN or infinite loss or energies)."""
+
+
 class PCDTrainer:
     """Persistent contrastive divergence for M members at once.
 
@@ -153,8 +157,19 @@ class PCDTrainer:
         self.opt.step()
         return loss.detach(), e_pos.detach().mean(1), e_neg.detach().mean(1)
 
-    def train(self, progress=None) -> EBMHistory:
-        rows = [self.step() for _ in (progress or range(self.cfg.iterations))]
+    def train(self, progress=None, label: str = "") -> EBMHistory:
+        """Every iteration; a member whose loss or energies turn non-finite stops the fit
+        (:class:`NonFiniteEnergyError` naming the member's seed and the iteration)."""
+        rows = []
+        for it in progress or range(self.cfg.iterations):
+            row = self.step()
+            bad = ~(torch.isfinite(row[0]) & torch.isfinite(row[1]) & torch.isfinite(row[2]))
+            if bool(bad.any()):
+                seed = self.seeds[int(torch.nonzero(bad)[0])]
+                raise NonFiniteEnergyError(
+                    f"ebm {label}: the energy model of the member with seed {seed} became non-finite at iteration "
+                    f"{it} (loss {float(row[0][bad][0])}); lower ebm.learning_rate or ebm.step_size")
+            rows.append(row)
         return EBMHistory(*(torch.stack([r[i] for r in rows]) for i in range(3)))
 
 
@@ -241,7 +256,7 @@ def fit_members(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds:
     trainer = PCDTrainer(data, counts, cfg, seeds, device)
     bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [{len(seeds)} members]", disable=not progress,
                mininterval=2.0)
-    history = trainer.train(bar)
+    history = trainer.train(bar, label)
     state = {k: v.detach().cpu().clone() for k, v in trainer.model.state_dict().items()}  # not views of the optimiser
     history = EBMHistory(*(t.cpu() for t in (history.loss, history.energy_pos, history.energy_neg)))
     return EnergyFit(state, history, diagnostics(trainer))
