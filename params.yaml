@@ -71,7 +71,7 @@ experts:                    # Table 3 and the demonstrators (SB3, raw state)
       paper_expert: "500.00 ± 0.00"
     lunarlander:
       algo: ppo
-      pretrained: null
+      pretrained: experts/lunarlander/model.zip
       max_timesteps: 3000000
       target_return: 271.71
       eval_every: 49152
