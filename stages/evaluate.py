@@ -10,12 +10,13 @@ import pandas as pd
 
 from icil.envs import spurious
 from icil.evaluation import EvalEnv, EvalJob, run_eval_job, scaled_return
-from icil.seeding import derive_seed, episode_seeds, held_out_env_seed
 from icil.parallel import map_in_processes
+from icil.seeding import derive_seed, episode_seeds, held_out_env_seed
 from icil.stage import (
     atomic_write_text,
     expert_files,
     parse_args,
+    provenance_columns,
     read_json,
     repo_root,
     setup,
@@ -86,6 +87,7 @@ def main() -> None:
                              "mean_return": np.nan, "std_return": np.nan, "scaled_return": np.nan,
                              "action_match": np.nan, "mean_length": np.nan, "n_episodes": 0, "failed": True})
     table = pd.DataFrame(rows).sort_values(["split", "n_traj", "repetition"]).reset_index(drop=True)
+    table = table.assign(**provenance_columns(params))
     out = Path(args.out)
     atomic_write_text(out, table.to_csv(index=False))
 

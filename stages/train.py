@@ -11,7 +11,7 @@ from icil.data import demos as demo_io
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
 from icil.seeding import member_seed
-from icil.stage import atomic_dir, parse_args, repo_root, setup
+from icil.stage import atomic_dir, parse_args, provenance_columns, repo_root, setup
 from icil.tracking import ChildRun, flatten, stage_run
 from icil.training import Member, TrainJob, save_checkpoint, train_parallel
 
@@ -45,6 +45,7 @@ def main() -> None:
             "seed": [m.seed for m in members], "failed": result.failed, "failed_at": result.failed_at,
             **{f"final_{k}": v[-1] for k, v in result.history.items()},
             **result.diagnostics,
+            **provenance_columns(params),
         })
         with atomic_dir(Path(args.out)) as tmp:
             save_checkpoint(tmp / "model.pt", args.method, args.env, task, result)

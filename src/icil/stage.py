@@ -83,9 +83,11 @@ def setup(params_path: str, overrides: list[str] | None = None) -> Params:
     return params
 
 
-def run_provenance(params: Params) -> dict[str, str]:
-    """CPU capability, device and operators of this stage (for metadata and MLflow tags)."""
-    return provenance(params.runtime.device)
+def provenance_columns(params: Params) -> dict[str, str]:
+    """The columns a result table carries to say where its numbers came from: ``run_cpu_capability``,
+    ``run_device`` and ``run_operators`` (results agree across them to float rounding, not bit for bit)."""
+    info = provenance(params.runtime.device)
+    return {f"run_{k}": info[k] for k in ("cpu_capability", "device", "operators")}
 
 
 def repo_root() -> Path:
