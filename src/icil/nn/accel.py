@@ -195,7 +195,8 @@ def reference_mlp(x: torch.Tensor, weights: list[torch.Tensor], biases: list[tor
 
 class _MemberMLP(torch.autograd.Function):
     """``member_mlp`` with its own backward; under ``create_graph`` (a gradient that is differentiated
-    again, as ValueDICE's penalty does) the backward differentiates :func:`reference_mlp` instead."""
+    again by a caller that did not ask for ``twice_differentiable``) the backward differentiates
+    :func:`reference_mlp` instead, so second derivatives stay correct."""
 
     @staticmethod
     def forward(ctx, x, activation: str, n_layers: int, *tensors):
