@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from icil.stage import (
     repo_root,
     setup,
 )
-from icil.tracking import ChildRun, stage_run
+from icil.tracking import ChildRun, flatten, stage_run
 from icil.training import load_checkpoint, select_state
 
 
@@ -96,7 +95,7 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params({"test_episodes": splits["test"], "train_episodes": splits["train"],
                             "random_baseline": params.experts.random_baseline, "random_return": random_ret,
-                            "expert_return": expert_ret, "spurious": json.dumps(spec.__dict__)})
+                            "expert_return": expert_ret, **flatten({"spurious": spec})})
         summary = table[~table.failed].groupby(["split", "n_traj"]).scaled_return.mean()
         tracker.log_metrics({f"scaled_{s}_n{n}": v for (s, n), v in summary.items()})
         children = []
