@@ -110,7 +110,8 @@ class MemberNetwork(nn.Module):
         must not update this network; it then skips their gradients' arithmetic. ``twice_differentiable``:
         a gradient of the output will be differentiated again (:func:`icil.nn.accel.member_mlp`)."""
         g, b = x.shape[:2]
-        with _frozen(self, frozen):
+        convolutional = self.encoder is not None or self.decoder is not None
+        with _frozen(self) if frozen and convolutional else contextlib.nullcontext():
             v = self.encoder(x) if self.encoder is not None else x.reshape(g, b, -1)
             if extra is not None:
                 v = torch.cat([v, extra], -1)
@@ -121,12 +122,9 @@ class MemberNetwork(nn.Module):
 
 
 @contextlib.contextmanager
-def _frozen(net: MemberNetwork, frozen: bool) -> Iterator[None]:
+def _frozen(net: MemberNetwork) -> Iterator[None]:
     """The convolutional parts' parameters as constants inside (the MLP takes ``frozen`` itself)."""
     convs = [p for part in (net.encoder, net.decoder) if part is not None for p in part.parameters()]
-    if not frozen or not convs:
-        yield
-        return
     before = [p.requires_grad for p in convs]
     for p in convs:
         p.requires_grad_(False)
