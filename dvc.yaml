@@ -286,14 +286,201 @@ stages:
     outs:
       - runs/noise/${item.n_noise}/eval/${item.method}.csv
 
+  # The set-up study (reproducibility): the compared set-ups, every method of studies.setup.compared_methods,
+  # on each machine of studies.setup.machines (python -m icil.machine: a CPU capability and operator choice).
+  setup_data:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.compared}
+    cmd:
+      - >-
+        python -m icil.machine ${item.machine} stages/demos.py --env ${item.env} --experts data/experts/${item.env}
+        --setup ${item.setup} --out runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      - >-
+        python -m icil.machine ${item.machine} stages/ebm.py --env ${item.env}
+        --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+    deps:
+      - stages/demos.py
+      - stages/ebm.py
+      - src/icil/machine.py
+      - src/icil/data/collect.py
+      - src/icil/data/demos.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/ebm.py
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/seeding.py
+      - data/experts/${item.env}
+    params:
+      - envs.${item.env}
+      - spurious
+      - studies.setup.setups.${item.setup}
+      - demos
+      - ebm
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+    outs:
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+
+  setup_run:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.compared}
+      method: ${studies.setup.compared_methods}
+    cmd:
+      - >-
+        python -m icil.machine ${item.machine} stages/train.py --env ${item.env} --method ${item.method}
+        --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+        --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - >-
+        python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
+        --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+        --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    deps:
+      - stages/train.py
+      - stages/evaluate.py
+      - src/icil/machine.py
+      - src/icil/training.py
+      - src/icil/evaluation.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/ebm.py
+      - src/icil/seeding.py
+      - src/icil/data/demos.py
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      - data/experts/${item.env}
+    params:
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+      - train
+      - methods.${item.method}
+      - envs.${item.env}
+      - spurious
+      - studies.setup.setups.${item.setup}
+      - evaluate
+      - experts.random_baseline
+    outs:
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+
+  # The set-up study (reproducibility): the released switches alone, the methods of studies.setup.switch_methods,
+  # on each machine of studies.setup.machines (python -m icil.machine: a CPU capability and operator choice).
+  switch_data:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.switches}
+    cmd:
+      - >-
+        python -m icil.machine ${item.machine} stages/demos.py --env ${item.env} --experts data/experts/${item.env}
+        --setup ${item.setup} --out runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      - >-
+        python -m icil.machine ${item.machine} stages/ebm.py --env ${item.env}
+        --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+    deps:
+      - stages/demos.py
+      - stages/ebm.py
+      - src/icil/machine.py
+      - src/icil/data/collect.py
+      - src/icil/data/demos.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/ebm.py
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/seeding.py
+      - data/experts/${item.env}
+    params:
+      - envs.${item.env}
+      - spurious
+      - studies.setup.setups.${item.setup}
+      - demos
+      - ebm
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+    outs:
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+
+  switch_run:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.switches}
+      method: ${studies.setup.switch_methods}
+    cmd:
+      - >-
+        python -m icil.machine ${item.machine} stages/train.py --env ${item.env} --method ${item.method}
+        --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+        --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - >-
+        python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
+        --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+        --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    deps:
+      - stages/train.py
+      - stages/evaluate.py
+      - src/icil/machine.py
+      - src/icil/training.py
+      - src/icil/evaluation.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/ebm.py
+      - src/icil/seeding.py
+      - src/icil/data/demos.py
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      - data/experts/${item.env}
+    params:
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+      - train
+      - methods.${item.method}
+      - envs.${item.env}
+      - spurious
+      - studies.setup.setups.${item.setup}
+      - evaluate
+      - experts.random_baseline
+    outs:
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+
   report:
     cmd: >-
       python stages/report.py --eval runs/eval --noise runs/noise --ebm runs/ebm --train runs/train
-      --experts data/experts --out reports
+      --experts data/experts --setups runs/setups --out reports
     deps:
       - stages/report.py
       - src/icil/figures.py
       - src/icil/stats.py
+      - src/icil/claims.py
+      - src/icil/setup_study.py
+      - runs/setups/${studies.setup.reference_machine}
       - runs/eval
       - runs/noise
       - runs/ebm
@@ -319,8 +506,33 @@ stages:
           cache: false
       - reports/ebm_diagnostics.md:
           cache: false
+      - reports/figure_setup_study.png:
+          cache: false
+      - reports/setup_study.md:
+          cache: false
+      - reports/claims.md:
+          cache: false
     metrics:
       - reports/metrics.json:
+          cache: false
+
+  # The cross-machine reproduction: the set-up study's two machines, cell by cell and claim by claim.
+  cross_machine:
+    cmd: python stages/cross_machine.py --setups runs/setups --out reports
+    deps:
+      - stages/cross_machine.py
+      - src/icil/claims.py
+      - src/icil/setup_study.py
+      - src/icil/stats.py
+      - runs/setups
+    params:
+      - report
+      - studies.setup
+    outs:
+      - reports/cross_machine.md:
+          cache: false
+    metrics:
+      - reports/cross_machine.json:
           cache: false
 
   # The healthcare experiment (appendix E.1, docs/mimic.md): MIMIC-III mechanical ventilation.

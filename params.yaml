@@ -131,6 +131,7 @@ methods:
   icil_no_dyn: {<<: *icil, variant_of: icil, w_dyn: 0.0}
   icil_no_mi: {<<: *icil, variant_of: icil, w_mi: 0.0}
   icil_no_energy: {<<: *icil, variant_of: icil, w_energy: 0.0}
+  icil_released: {<<: *icil, variant_of: icil, released_code: true}   # the set-up study's released ICIL
   rcal: &rcal               # appendix E.2: cross entropy on Q-logits + L1 on the implied rewards
     sparsity_weight: 0.01
     discount: 0.99          # gamma of r(s, a) = Q(s, a) - gamma max Q(s', .); the paper gives none
@@ -175,6 +176,7 @@ report:
   seed: 0
   figure6_env: cartpole
   figure6_methods: [bc, bc_irm, icil]
+  near_expert: 0.9         # claim 2: BC is near the demonstrator in training from this scaled return
 
 studies:                    # appendix F
   ablation_env: cartpole    # Figure 5: ICIL, these variants and BC
@@ -183,6 +185,21 @@ studies:                    # appendix F
   noise_n_traj: 5
   noise_sizes: [3, 6, 9, 12]
   noise_methods: [bc, edm, icil]   # as in the paper
+  setup:                    # the set-up study: why the paper's gap appears (reports/README.md)
+    envs: [acrobot, cartpole, lunarlander]
+    setups:                 # name -> overrides of `spurious`; add a line to add a set-up
+      paper: {orthogonal_test_matrix: false, env_index_feature: false, state_noise_std: 0.0, next_state_horizon: 1}
+      released: {orthogonal_test_matrix: true, env_index_feature: true, state_noise_std: 0.001, next_state_horizon: 5}
+      env_index: {env_index_feature: true}
+      orthogonal_test: {orthogonal_test_matrix: true}
+      state_noise: {state_noise_std: 0.001}
+      horizon_5: {next_state_horizon: 5}
+    compared: [paper, released]      # each with every method of compared_methods
+    compared_methods: [bc, bc_irm, icil, icil_released]
+    switches: [env_index, orthogonal_test, state_noise, horizon_5]   # the paper's set-up with one switch on
+    switch_methods: [bc, icil]
+    machines: [native, lower-torch]  # the study once per machine: native, and one CPU capability lower
+    reference_machine: native        # with our operators off (the cross-machine reproduction)
 
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:

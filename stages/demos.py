@@ -11,8 +11,9 @@ from icil.tracking import flatten, stage_run
 
 
 def main() -> None:
-    args = parse_args("Collect expert demonstrations in the training environments.", "env", "experts", "out")
-    params = setup(args.params, args.set)
+    args = parse_args("Collect expert demonstrations in the training environments.", "env", "experts", "out",
+                      setups=True)
+    params = setup(args.params, args.set, args.setup)
     gym_id = params.env(args.env).gym_id
     expert = load_expert(Path(args.experts))
     with stage_run(params.tracking.enabled, repo_root(), "demos", f"demos@{args.env}", {"env": args.env},

@@ -26,8 +26,8 @@ from icil.training import load_checkpoint, select_state
 
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
-                      "out")
-    params = setup(args.params, args.set)
+                      "out", setups=True)
+    params = setup(args.params, args.set, args.setup)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
     try:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from icil import figures
+from icil import claims, figures, setup_study
 from icil.envs.registry import task_info
 from icil.stage import (
     atomic_write_text,
@@ -20,7 +20,8 @@ from icil.stage import (
 from icil.tracking import stage_run
 
 OUTPUTS = ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
-           "figure7_noise_size.png", "table3.md", "summary.md", "ebm_diagnostics.md", "metrics.json")
+           "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md", "ebm_diagnostics.md",
+           "setup_study.md", "claims.md", "metrics.json")
 
 
 def read_csvs(paths: list[Path]) -> pd.DataFrame:
@@ -81,7 +82,7 @@ def energy_term_rows(train: Path, envs: list[str], methods: list[str], scaled: p
 
 
 def main() -> None:
-    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "train", "experts", "out")
+    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "train", "experts", "setups", "out")
     params = setup(args.params, args.set)
     cfg, grid, studies = params.report, params.grid, params.studies
     boot = {"n_boot": cfg.n_boot, "confidence": cfg.confidence, "seed": cfg.seed}
@@ -93,8 +94,8 @@ def main() -> None:
     figures.plot_train_vs_test(df, out / "figure6_train_vs_test.png", cfg.figure6_env, cfg.figure6_methods, **boot)
     ablation = ["icil", *studies.ablation_methods, "bc"]
     ablation_df = read_csvs([evals / studies.ablation_env / f"{m}.csv" for m in studies.ablation_methods])
-    figures.plot_ablation(pd.concat([df, ablation_df], ignore_index=True), out / "figure5_ablation.png",
-                          studies.ablation_env, ablation, **boot)
+    with_ablation = pd.concat([df, ablation_df], ignore_index=True)
+    figures.plot_ablation(with_ablation, out / "figure5_ablation.png", studies.ablation_env, ablation, **boot)
     noise_df = read_csvs([Path(args.noise) / str(n) / "eval" / f"{m}.csv"
                           for n in studies.noise_sizes for m in studies.noise_methods])
     figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", **boot)
@@ -102,7 +103,7 @@ def main() -> None:
                       + figures.table3_markdown(table3_rows(Path(args.experts), grid.envs)) + "\n")
     n_traj = studies.noise_n_traj
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
-                      + figures.summary_markdown(pd.concat([df, ablation_df], ignore_index=True), **boot)
+                      + figures.summary_markdown(with_ablation, **boot)
                       + f"\n\n### Noise size ({figures.env_label(studies.noise_env)}, N_traj = {n_traj}, Figure 7)\n\n"
                       + figures.noise_markdown(noise_df, **boot)
                       + "\n\n## Every method against ICIL\n\n" + figures.comparison_markdown(df, "icil", **boot) + "\n")
@@ -111,8 +112,22 @@ def main() -> None:
                       + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs))
                       + "\n\n## What the energy term can teach ICIL\n\n"
                       + figures.energy_term_markdown(energy_term_rows(
-                          Path(args.train), grid.envs, ["icil", *studies.ablation_methods],
-                          pd.concat([df, ablation_df], ignore_index=True))) + "\n")
+                          Path(args.train), grid.envs, ["icil", *studies.ablation_methods], with_ablation)) + "\n")
+    study, intervals = studies.setup, claims.Boot(**boot)
+    setups = [*study.compared, *study.switches]
+    study_df = setup_study.read_study(Path(args.setups), study.reference_machine, study)
+    setup_study.plot_study(study_df, out / "figure_setup_study.png", setups, intervals)
+    atomic_write_text(out / "setup_study.md", f"# The set-up study (machine `{study.reference_machine}`)\n\n"
+                      + setup_study.study_markdown(study_df, setups, intervals) + "\n")
+    verdicts = (claims.grid_verdicts(df, with_ablation, noise_df, studies.ablation_env, studies.noise_env,
+                                     cfg.near_expert, intervals)
+                + setup_study.study_verdicts(study_df, setups, cfg.near_expert, intervals))
+    atomic_write_text(out / "claims.md", "# The paper's claims, decided by our runs\n\n"
+                      "`grid` is the main grid (every method, the paper's set-up as in `spurious`); the other set-ups "
+                      f"are the set-up study's (machine `{study.reference_machine}`). Intervals: {cfg.confidence:.0%} "
+                      f"percentile bootstrap ({cfg.n_boot} resamples), members pooled over N_traj and paired by "
+                      "(N_traj, repetition); see `src/icil/claims.py` for each test.\n\n"
+                      + claims.verdicts_markdown(verdicts, figures.env_label))
     write_json(out / "metrics.json", figures.summary_metrics(df, **boot))
     with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},
                    params.tracking.experiment_prefix) as tracker:

@@ -48,6 +48,15 @@ def test_repository_params_are_valid() -> None:
      "experts.agents.cartpole.hyperparams.learning_rate"),
     (lambda d: d["runtime"].update(operators="fast"), "runtime.operators"),
     (lambda d: d["runtime"].update(device="tpu"), "runtime.device"),
+    (lambda d: d["studies"]["setup"]["setups"]["released"].update(state_nosie_std=0.1),
+     "studies.setup.setups.released.state_nosie_std"),
+    (lambda d: d["studies"]["setup"]["setups"]["released"].update(next_state_horizon=0),
+     "studies.setup.setups.released.next_state_horizon"),
+    (lambda d: d["studies"]["setup"].update(compared=["paper", "relesed"]), "studies.setup.compared[1]"),
+    (lambda d: d["studies"]["setup"].update(switch_methods=["bc", "gail"]), "studies.setup.switch_methods[1]"),
+    (lambda d: d["studies"]["setup"].update(switches=["paper"]), "studies.setup.switches"),
+    (lambda d: d["studies"]["setup"].update(machines=["native", "avx1-torch"]), "studies.setup.machines[1]"),
+    (lambda d: d["studies"]["setup"].update(reference_machine="laptop"), "studies.setup.reference_machine"),
 ])
 def test_bad_params_name_the_key(tmp_path: Path, edit, key: str) -> None:
     path = write_params(tmp_path, edit)

@@ -35,11 +35,13 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
                 | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
                 | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
                    for m in studies.noise_methods}
-                | {"report", "mimic_synthetic", "mimic_extract", "mimic_ebm", "mimic_report"}
+                | study_stages(params.studies.setup, "data") | study_stages(params.studies.setup, "run")
+                | {"report", "cross_machine", "mimic_synthetic", "mimic_extract", "mimic_ebm", "mimic_report"}
                 | {f"mimic_{s}@{m}" for s in ("train", "evaluate") for m in params.mimic.methods})
     assert ran_stages(output) == expected
     for name in ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
-                 "figure7_noise_size.png", "table3.md", "summary.md", "ebm_diagnostics.md", "metrics.json"):
+                 "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md",
+                 "ebm_diagnostics.md", "setup_study.md", "claims.md", "cross_machine.md", "metrics.json"):
         assert (root / "reports" / name).stat().st_size > 100
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     members = len(params.grid.n_traj) * params.grid.repetitions
@@ -48,6 +50,36 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
     assert "CartPole" in (root / "reports/table3.md").read_text()
     mimic = (root / "reports/mimic_table.md").read_text()
     assert "SYNTHETIC" in mimic and "ICIL (paper)" in mimic and "0.855" in mimic
+
+
+def study_stages(study, kind: str) -> set[str]:
+    """The set-up study's stage names: `setup_<kind>` and `switch_<kind>` (kind = data | run)."""
+    groups = {"setup": (study.compared, study.compared_methods), "switch": (study.switches, study.switch_methods)}
+    return {f"{group}_{kind}@{machine}-{env}-{setup}" + (f"-{method}" if kind == "run" else "")
+            for group, (setups, methods) in groups.items() for machine in study.machines for env in study.envs
+            for setup in setups for method in (methods if kind == "run" else [None])}
+
+
+def test_setup_study_runs_on_both_machines_and_compares_them(repo: tuple[Path, str]) -> None:
+    """Each machine's members ran under its CPU capability and operators, every cell of the study was
+    evaluated in the test and a training environment, and the reports name the set-ups and machines."""
+    root, _ = repo
+    params = OmegaConf.load(root / "params.yaml")
+    study = params.studies.setup
+    for machine in study.machines:
+        table = pd.read_csv(root / f"runs/setups/{machine}/cartpole/released/eval/icil.csv")
+        assert set(table.split) == {"test", "train"} and table.scaled_return.notna().all()
+        operators = set(pd.read_csv(root / f"runs/setups/{machine}/cartpole/released/train/icil/members.csv")
+                        .run_operators)
+        assert operators == {"torch"} if machine.endswith("-torch") else operators <= {"ours", "torch"}
+    native = pd.read_csv(root / "runs/setups/native/cartpole/released/eval/bc.csv").run_cpu_capability
+    lowered = pd.read_csv(root / "runs/setups/lower-torch/cartpole/released/eval/bc.csv").run_cpu_capability
+    assert set(native) != set(lowered)
+    claims = (root / "reports/claims.md").read_text()
+    assert all(s in claims for s in ("| grid |", "| paper |", "| released |", "| state_noise |"))
+    cross = (root / "reports/cross_machine.md").read_text()
+    assert "`native` against `lower-torch`" in cross and "cells' intervals overlap" in cross
+    assert OmegaConf.load(root / "reports/cross_machine.json").cells == 2 * 2 * 2 * 2 + 1 * 1 * 2 * 2  # set-ups x methods x splits x N_traj
 
 
 def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
@@ -79,7 +111,7 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     assert changed == ({f"evaluate@{e}-{m}" for e in p.grid.envs for m in p.grid.methods}
                        | {f"ablation_evaluate@{m}" for m in studies.ablation_methods}
                        | {f"noise_evaluate@{n}-{m}" for n in studies.noise_sizes for m in studies.noise_methods}
-                       | {"report"})
+                       | study_stages(studies.setup, "run") | {"report", "cross_machine"})
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     assert set(table[table.split == "test"].n_episodes) == {4}
     # a runtime-only setting changes no result, so nothing re-runs

@@ -214,11 +214,33 @@ class ReportConfig:
     seed: int = 0
     figure6_env: str = "cartpole"
     figure6_methods: list[str] = bounded(["bc", "bc_irm", "icil"])
+    near_expert: float = bounded(0.9, ge=0.0, le=1.0,
+                                 doc="scaled training return from which BC counts as near the demonstrator (claim 2)")
+
+
+MACHINE_CAPABILITIES = ("native", "lower", "default", "avx2", "avx512")
+"""`native`: the CPU's best; `lower`: one capability below it; or torch's ATEN_CPU_CAPABILITY names."""
+
+
+@dataclass
+class SetupStudyConfig:
+    """The set-up study: the paper's data set-up against the released code's, and each released switch
+    alone (reproducibility issue). Each set-up overrides `spurious`; each machine is a CPU capability
+    and an operator choice the whole study runs under (the cross-machine reproduction)."""
+
+    envs: list[str] = bounded(["acrobot", "cartpole", "lunarlander"], doc="tasks of the study")
+    setups: dict[str, dict[str, Any]] = bounded({}, doc="set-up name -> overrides of `spurious`")
+    compared: list[str] = bounded([], doc="set-ups trained with every method of `compared_methods`")
+    compared_methods: list[str] = bounded([], doc="methods under the `compared` set-ups")
+    switches: list[str] = bounded([], doc="set-ups trained with the methods of `switch_methods`")
+    switch_methods: list[str] = bounded([], doc="methods under the `switches` set-ups")
+    machines: list[str] = bounded(["native"], doc="<capability>-<operators> (or `native`) the study runs under")
+    reference_machine: str = bounded("native", doc="the machine the report's figure and verdicts use")
 
 
 @dataclass
 class StudiesConfig:
-    """Appendix F: the ablation (Figure 5) and noise-size (Figure 7) studies."""
+    """Appendix F: the ablation (Figure 5) and noise-size (Figure 7) studies, and the set-up study."""
 
     ablation_env: str = "cartpole"
     ablation_methods: list[str] = bounded([],
@@ -227,6 +249,7 @@ class StudiesConfig:
     noise_n_traj: int = bounded(5, ge=1)
     noise_sizes: list[int] = bounded([3, 6, 9, 12], doc="numbers of noise variables (Figure 7)")
     noise_methods: list[str] = bounded([], doc="methods of Figure 7 (the paper: ICIL, BC, EDM)")
+    setup: SetupStudyConfig = field(default_factory=SetupStudyConfig)
 
 
 @dataclass

@@ -26,7 +26,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from icil.stats import CONFIDENCE, N_BOOT, SEED, paired_differences, summarise  # noqa: E402
+from icil.stats import CONFIDENCE, N_BOOT, SEED, format_ci, paired_differences, summarise  # noqa: E402
 
 METHOD_LABELS = {
     "bc": "BC",
@@ -38,6 +38,7 @@ METHOD_LABELS = {
     "valuedice": "ValueDICE",
     "valuedice_irm": "VDICE-IRM",
     "icil": "ICIL",
+    "icil_released": "ICIL (released code)",
 }
 ENV_LABELS = {"cartpole": "CartPole", "acrobot": "Acrobot", "lunarlander": "LunarLander"}
 
@@ -58,6 +59,7 @@ METHOD_STYLES = {
     "icil_no_dyn": ("#7f7f7f", "p"),
     "icil_no_mi": ("#bcbd22", "<"),
     "icil_no_energy": ("#e377c2", ">"),
+    "icil_released": ("#fb9a99", "*"),
 }
 _FALLBACK_COLOURS = ("#8c564b", "#7f7f7f", "#bcbd22", "#17becf", "#e377c2", "#000000")
 _FALLBACK_MARKERS = ("h", "p", "<", ">", "8", "H")
@@ -92,7 +94,7 @@ def method_style(method: str) -> tuple[str, str]:
     return _FALLBACK_COLOURS[h % len(_FALLBACK_COLOURS)], _FALLBACK_MARKERS[h % len(_FALLBACK_MARKERS)]
 
 
-def _ordered(values: Iterable[str], fixed: Iterable[str]) -> list[str]:
+def ordered(values: Iterable[str], fixed: Iterable[str]) -> list[str]:
     """Unique ``values``: those in ``fixed`` in that order, then the rest sorted."""
     present = set(values)
     known = [v for v in fixed if v in present]
@@ -114,21 +116,30 @@ def _save_png(fig: Figure, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def _png_figure(
-    path: str | os.PathLike, ncols: int, figsize: tuple[float, float]
-) -> Iterator[tuple[Figure, list[Axes]]]:
-    """A one-row figure under the seaborn "whitegrid" theme, saved to ``path`` on exit, always closed."""
+def png_grid(
+    path: str | os.PathLike, nrows: int, ncols: int, figsize: tuple[float, float]
+) -> Iterator[tuple[Figure, list[list[Axes]]]]:
+    """A grid of panels under the seaborn "whitegrid" theme, saved to ``path`` on exit, always closed."""
     theme = {**sns.axes_style("whitegrid"), **sns.plotting_context("notebook")}
     with matplotlib.rc_context(theme):
-        fig, axes = plt.subplots(1, ncols, figsize=figsize, squeeze=False, layout="constrained")
+        fig, axes = plt.subplots(nrows, ncols, figsize=figsize, squeeze=False, layout="constrained")
         try:
-            yield fig, list(axes[0])
+            yield fig, [list(row) for row in axes]
             _save_png(fig, Path(path))
         finally:
             plt.close(fig)
 
 
-def _reference_lines(ax: Axes) -> None:
+@contextlib.contextmanager
+def _png_figure(
+    path: str | os.PathLike, ncols: int, figsize: tuple[float, float]
+) -> Iterator[tuple[Figure, list[Axes]]]:
+    """A one-row figure (see :func:`png_grid`)."""
+    with png_grid(path, 1, ncols, figsize) as (fig, axes):
+        yield fig, axes[0]
+
+
+def reference_lines(ax: Axes) -> None:
     """Dashed lines at the demonstrator (1) and random (0) levels, labelled in place; call after the data."""
     for level, text in ((1.0, "demonstrator"), (0.0, "random")):
         ax.axhline(level, color="0.4", linestyle="--", linewidth=0.9, zorder=1)
@@ -138,7 +149,7 @@ def _reference_lines(ax: Axes) -> None:
     ax.set_ylim(min(lo, -0.08), max(hi, 1.08))
 
 
-def _draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-", x: str = "n_traj") -> None:
+def draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-", x: str = "n_traj") -> None:
     """Mean line with markers and its bootstrap band, one point per value of ``x``."""
     s = summary.sort_values(x)
     colour, marker = method_style(method)
@@ -147,7 +158,7 @@ def _draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-
     ax.fill_between(s[x], s["lo"], s["hi"], color=colour, alpha=0.2, linewidth=0)
 
 
-def _legend_entries(axes: Sequence[Axes]) -> tuple[list[Artist], list[str]]:
+def legend_entries(axes: Sequence[Axes]) -> tuple[list[Artist], list[str]]:
     """Handles and labels across ``axes``, each label once (its first handle), in drawing order."""
     entries: dict[str, Artist] = {}
     for ax in axes:
@@ -158,12 +169,12 @@ def _legend_entries(axes: Sequence[Axes]) -> tuple[list[Artist], list[str]]:
 
 def _finish_panel(fig: Figure, ax: Axes, title: str, xticks: Iterable, xlabel: str, ylabel: str) -> None:
     """Reference lines, title, axis labels and the outside legend of a one-panel figure."""
-    _reference_lines(ax)
+    reference_lines(ax)
     ax.set_title(title)
     ax.set_xticks(sorted(xticks))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    fig.legend(*_legend_entries([ax]), loc="outside right center", frameon=False)
+    fig.legend(*legend_entries([ax]), loc="outside right center", frameon=False)
 
 
 def plot_scaled_return_vs_ntraj(
@@ -178,21 +189,21 @@ def plot_scaled_return_vs_ntraj(
     if test.empty:
         raise ValueError("no test-split rows to plot")
     summary = summarise(test, ["env", "method", "n_traj"], VALUE, n_boot, confidence, seed)
-    envs = _ordered(summary["env"], ENV_LABELS)
-    methods = _ordered(summary["method"], METHOD_LABELS)
+    envs = ordered(summary["env"], ENV_LABELS)
+    methods = ordered(summary["method"], METHOD_LABELS)
     with _png_figure(path, len(envs), (4.0 * len(envs) + 1.6, 3.8)) as (fig, axes):
         for ax, env in zip(axes, envs):
             env_summary = summary[summary["env"] == env]
             for method in methods:
                 part = env_summary[env_summary["method"] == method]
                 if not part.empty:
-                    _draw_band(ax, part, method)
-            _reference_lines(ax)
+                    draw_band(ax, part, method)
+            reference_lines(ax)
             ax.set_title(env_label(env))
             ax.set_xticks(sorted(env_summary["n_traj"].unique()))
         axes[0].set_ylabel(YLABEL_TEST)
         fig.supxlabel(XLABEL)
-        fig.legend(*_legend_entries(axes), loc="outside right center", frameon=False)
+        fig.legend(*legend_entries(axes), loc="outside right center", frameon=False)
 
 
 def plot_train_vs_test(
@@ -217,13 +228,13 @@ def plot_train_vs_test(
             for split, linestyle in SPLIT_LINESTYLES.items():
                 part = summary[(summary["method"] == method) & (summary["split"] == split)]
                 if not part.empty:
-                    _draw_band(ax, part, method, linestyle)
-        _reference_lines(ax)
+                    draw_band(ax, part, method, linestyle)
+        reference_lines(ax)
         ax.set_title(f"{env_label(env)}: train vs test environments")
         ax.set_xticks(sorted(summary["n_traj"].unique()))
         ax.set_xlabel(XLABEL)
         ax.set_ylabel("Scaled return")
-        handles, labels = _legend_entries([ax])
+        handles, labels = legend_entries([ax])
         handles += [Line2D([], [], color="0.3", linestyle=ls) for ls in SPLIT_LINESTYLES.values()]
         labels += [f"{split} environment" for split in SPLIT_LINESTYLES]
         fig.legend(handles, labels, loc="outside right center", frameon=False)
@@ -247,7 +258,7 @@ def plot_ablation(
         for method in dict.fromkeys(methods):
             part = summary[summary["method"] == method]
             if not part.empty:
-                _draw_band(ax, part, method)
+                draw_band(ax, part, method)
         _finish_panel(fig, ax, f"{env_label(env)}: ablation of ICIL's loss", summary["n_traj"].unique(), XLABEL,
                       YLABEL_TEST)
 
@@ -267,8 +278,8 @@ def plot_noise_size(
     envs = sorted(rows["env"].unique())
     n_traj = sorted(rows["n_traj"].unique())
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
-        for method in _ordered(summary["method"], METHOD_LABELS):
-            _draw_band(ax, summary[summary["method"] == method], method, x="n_noise")
+        for method in ordered(summary["method"], METHOD_LABELS):
+            draw_band(ax, summary[summary["method"] == method], method, x="n_noise")
         _finish_panel(fig, ax, f"{', '.join(env_label(e) for e in envs)}: N_traj = {', '.join(map(str, n_traj))}",
                       summary["n_noise"].unique(), "Number of noise variables", YLABEL_TEST)
 
@@ -278,11 +289,11 @@ def noise_markdown(df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = C
     summary = summarise(df[df["split"] == "test"], ["method", "n_noise"], VALUE, n_boot, confidence, seed)
     sizes = sorted(summary["n_noise"].unique())
     body = []
-    for method in _ordered(summary["method"], METHOD_LABELS):
+    for method in ordered(summary["method"], METHOD_LABELS):
         part = summary[summary["method"] == method].set_index("n_noise")
-        body.append([method_label(method)] + [_ci(*part.loc[n, ["mean", "lo", "hi"]]) if n in part.index else "–"
+        body.append([method_label(method)] + [format_ci(*part.loc[n, ["mean", "lo", "hi"]]) if n in part.index else "–"
                                               for n in sizes])
-    return "\n".join(_markdown_table(["Method", *(f"{n} noise variables" for n in sizes)], body))
+    return "\n".join(markdown_table(["Method", *(f"{n} noise variables" for n in sizes)], body))
 
 
 def ebm_markdown(rows: list[dict]) -> str:
@@ -291,7 +302,7 @@ def ebm_markdown(rows: list[dict]) -> str:
     header = ["Environment", "E(expert)", "E(random)", "E(final samples)", "expert < random"]
     body = [[env_label(r["env"]), f"{r['expert']:.3f}", f"{r['random']:.3f}", f"{r['samples']:.3f}",
              f"{r['below']} of {r['members']}"] for r in rows]
-    return "\n".join(_markdown_table(header, body))
+    return "\n".join(markdown_table(header, body))
 
 
 def energy_term_markdown(rows: list[dict]) -> str:
@@ -306,7 +317,7 @@ def energy_term_markdown(rows: list[dict]) -> str:
     note = ("On each member's own demonstrations (up to 256 transitions per training environment), after training: "
             "for every action the energy model scores the next observation ICIL's dynamics predict. A gap far "
             "below the spread means the energy barely tells the actions apart.")
-    return note + "\n\n" + "\n".join(_markdown_table(header, body))
+    return note + "\n\n" + "\n".join(markdown_table(header, body))
 
 
 def _pm(mean: float, std: float) -> str:
@@ -314,14 +325,7 @@ def _pm(mean: float, std: float) -> str:
     return f"{mean:.2f} ± {std:.2f}"
 
 
-def _ci(mean: float, lo: float, hi: float) -> str:
-    """``mean [lo, hi]`` with three decimals, ``n/a`` when nothing was averaged."""
-    if math.isnan(mean):
-        return "n/a"
-    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
-
-
-def _markdown_table(header: Sequence[str], body: Iterable[Sequence[str]]) -> list[str]:
+def markdown_table(header: Sequence[str], body: Iterable[Sequence[str]]) -> list[str]:
     """Lines of a GitHub-flavoured markdown table."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in body]
@@ -357,7 +361,7 @@ def table3_markdown(rows: list[dict]) -> str:
         ]
         for r in rows
     ]
-    return "\n".join(_markdown_table(TABLE3_HEADER, body)) + "\n"
+    return "\n".join(markdown_table(TABLE3_HEADER, body)) + "\n"
 
 
 def _test_summary(df: pd.DataFrame, value: str, n_boot: int, confidence: float, seed: int) -> pd.DataFrame:
@@ -368,7 +372,7 @@ def _test_summary(df: pd.DataFrame, value: str, n_boot: int, confidence: float, 
 def _cell(summary: pd.DataFrame, env: str, method: str, n_traj: int) -> str:
     """Formatted ``mean [lo, hi]`` of one (env, method, n_traj) cell, ``–`` when absent."""
     row = summary[(summary["env"] == env) & (summary["method"] == method) & (summary["n_traj"] == n_traj)]
-    return "–" if row.empty else _ci(*row.iloc[0][["mean", "lo", "hi"]])
+    return "–" if row.empty else format_ci(*row.iloc[0][["mean", "lo", "hi"]])
 
 
 def summary_markdown(
@@ -386,17 +390,17 @@ def summary_markdown(
         f"{confidence:.0%} percentile bootstrap ({n_boot} resamples, seed {seed}); failed members excluded.",
         "",
     ]
-    for env in _ordered(ret["env"], ENV_LABELS):
+    for env in ordered(ret["env"], ENV_LABELS):
         env_ret = ret[ret["env"] == env]
         n_trajs = sorted(env_ret["n_traj"].unique())
-        methods = _ordered(env_ret["method"], METHOD_LABELS)
+        methods = ordered(env_ret["method"], METHOD_LABELS)
         header = ["Method", *(f"n_traj={k}" for k in n_trajs), f"Action match (n_traj={n_trajs[-1]})"]
         body = [
             [method_label(m), *(_cell(ret, env, m, k) for k in n_trajs), _cell(match, env, m, n_trajs[-1])]
             for m in methods
         ]
         failed = env_ret[env_ret["n_failed"] > 0]
-        lines += [f"### {env_label(env)}", "", *_markdown_table(header, body), ""]
+        lines += [f"### {env_label(env)}", "", *markdown_table(header, body), ""]
         if not failed.empty:
             notes = [
                 f"{method_label(r.method)} n_traj={r.n_traj}: {r.n_failed} of {r.n + r.n_failed}"
@@ -419,15 +423,15 @@ def comparison_markdown(
     lines = [f"{ref} minus each method, scaled test return paired by (N_traj, repetition) and pooled over "
              f"N_traj; {confidence:.0%} percentile bootstrap of the mean difference. \"{ref} higher\" means the "
              "interval lies above 0.", ""]
-    for env in _ordered(diffs["env"], ENV_LABELS):
+    for env in ordered(diffs["env"], ENV_LABELS):
         body = []
         for r in diffs[diffs["env"] == env].set_index("method").loc[
-                _ordered(diffs.loc[diffs["env"] == env, "method"], METHOD_LABELS)].itertuples():
+                ordered(diffs.loc[diffs["env"] == env, "method"], METHOD_LABELS)].itertuples():
             verdict = f"{ref} higher" if r.lo > 0 else (f"{method_label(r.Index)} higher" if r.hi < 0 else "no clear difference")
             body.append([method_label(r.Index), f"{r.method_mean:.3f}", f"{r.reference_mean:.3f}",
-                         _ci(r.diff, r.lo, r.hi), str(r.n_pairs), verdict])
+                         format_ci(r.diff, r.lo, r.hi), str(r.n_pairs), verdict])
         lines += [f"### {env_label(env)}", "",
-                  *_markdown_table(["Method", "Its mean", f"{ref} mean", f"{ref} - method", "Pairs", "Verdict"], body), ""]
+                  *markdown_table(["Method", "Its mean", f"{ref} mean", f"{ref} - method", "Pairs", "Verdict"], body), ""]
     return "\n".join(lines)
 
 

@@ -29,6 +29,7 @@ from icil.config import (
     parse_section,
     read_params,
 )
+from icil.machine import parse_machine
 from icil.methods.registry import method_schema
 
 SECTIONS: dict[str, type] = {
@@ -93,15 +94,26 @@ class Params:
         return self.methods[name]
 
 
-def load_params(path: Path | str = "params.yaml", overrides: list[str] | None = None) -> Params:
-    """Read and validate the whole params file (every section, so a typo anywhere stops early)."""
+def load_params(path: Path | str = "params.yaml", overrides: list[str] | None = None,
+                setup: str | None = None) -> Params:
+    """Read and validate the whole params file (every section, so a typo anywhere stops early).
+    ``setup`` names a set-up of the set-up study (``studies.setup.setups``): its overrides replace
+    the matching keys of ``spurious``."""
     path = Path(path)
     data = read_params(path, overrides)
+    setups = ((data.get("studies") or {}).get("setup") or {}).get("setups") or {}
+    if setup is not None:
+        if setup not in setups:
+            raise ConfigError(f"params.yaml key 'studies.setup.setups.{setup}': unknown set-up (have {sorted(setups)})")
+        data["spurious"] = {**(data.get("spurious") or {}), **(setups[setup] or {})}
     unknown = sorted(set(data) - set(SECTIONS) - set(FREE_SECTIONS))
     if unknown:
         raise ConfigError(f"params.yaml key '{unknown[0]}': unknown section "
                           f"(known: {sorted([*SECTIONS, *FREE_SECTIONS])})")
     parsed = {name: parse_section(data.get(name), schema, name) for name, schema in SECTIONS.items()}
+    for name, changes in setups.items():
+        parse_section({**(data.get("spurious") or {}), **(changes or {})}, SpuriousConfig,
+                      f"studies.setup.setups.{name}")
     envs = {k: parse_section(v, EnvConfig, f"envs.{k}") for k, v in (data.get("envs") or {}).items()}
     methods, kinds = {}, {}
     for name, raw in (data.get("methods") or {}).items():
@@ -126,6 +138,7 @@ def _cross_check(p: Params) -> None:
         for i, method in enumerate(getattr(p.studies, key)):
             if method not in p.methods:
                 raise ConfigError(f"params.yaml key 'studies.{key}[{i}]': {method!r} has no section under 'methods'")
+    _check_setup_study(p)
     for i, n in enumerate(p.grid.n_traj):
         if n < 1:
             raise ConfigError(f"params.yaml key 'grid.n_traj[{i}]': must be >= 1, got {n}")
@@ -153,3 +166,29 @@ def _cross_check(p: Params) -> None:
                           "by the 2 training environments")
     if p.spurious.test_factor_low > p.spurious.test_factor_high:
         raise ConfigError("params.yaml key 'spurious.test_factor_low': greater than test_factor_high")
+
+
+def _check_setup_study(p: Params) -> None:
+    study, key = p.studies.setup, "studies.setup"
+    for i, env in enumerate(study.envs):
+        if env not in p.envs or env not in p.experts.agents:
+            raise ConfigError(f"params.yaml key '{key}.envs[{i}]': {env!r} needs sections under 'envs' and "
+                              "'experts.agents'")
+    for group in ("compared", "switches"):
+        for i, name in enumerate(getattr(study, group)):
+            if name not in study.setups:
+                raise ConfigError(f"params.yaml key '{key}.{group}[{i}]': {name!r} is not a set-up of "
+                                  f"'{key}.setups' (have {sorted(study.setups)})")
+    both = sorted(set(study.compared) & set(study.switches))
+    if both:
+        raise ConfigError(f"params.yaml key '{key}.switches': {both[0]!r} is also in '{key}.compared' "
+                          "(their outputs would collide)")
+    for group in ("compared_methods", "switch_methods"):
+        for i, method in enumerate(getattr(study, group)):
+            if method not in p.methods:
+                raise ConfigError(f"params.yaml key '{key}.{group}[{i}]': {method!r} has no section under 'methods'")
+    for i, name in enumerate(study.machines):
+        parse_machine(name, f"{key}.machines[{i}]")
+    if study.machines and study.reference_machine not in study.machines:
+        raise ConfigError(f"params.yaml key '{key}.reference_machine': {study.reference_machine!r} is not one of "
+                          f"'{key}.machines' {study.machines}")

@@ -56,24 +56,30 @@ def load_demos(path: Path) -> Demonstrations:
         raise SystemExit(f"error: {err}") from None
 
 
-def parse_args(description: str, *flags: str, argv: list[str] | None = None) -> argparse.Namespace:
-    """``flags`` are required ``--name value`` options; ``--params`` defaults to params.yaml."""
+def parse_args(description: str, *flags: str, argv: list[str] | None = None,
+               setups: bool = False) -> argparse.Namespace:
+    """``flags`` are required ``--name value`` options; ``--params`` defaults to params.yaml; with
+    ``setups``, ``--setup NAME`` applies a set-up of the set-up study to ``spurious``."""
     parser = argparse.ArgumentParser(description=description)
     for flag in flags:
         parser.add_argument(f"--{flag}", required=True)
+    if setups:
+        parser.add_argument("--setup", default=None, metavar="NAME",
+                            help="a set-up of studies.setup.setups whose overrides replace spurious keys")
     parser.add_argument("--params", default="params.yaml", help="the params file (default: params.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a params key for this run (a study's axis), e.g. spurious.n_noise=9")
     return parser.parse_args(argv)
 
 
-def setup(params_path: str, overrides: list[str] | None = None) -> Params:
+def setup(params_path: str, overrides: list[str] | None = None, setup_name: str | None = None) -> Params:
     """Validate the params file (with ``overrides``) and apply the runtime settings: threads, the
     device (``runtime.device`` becomes ``cpu`` or ``cuda``) and the operators (``runtime.operators``,
     or the environment variable ICIL_OPERATORS where set; our CPU operators are built and checked
-    once here, see :mod:`icil.nn.accel`); exit naming the key on a bad value."""
+    once here, see :mod:`icil.nn.accel`); ``setup_name`` applies a set-up of the set-up study. Exit
+    naming the key on a bad value."""
     try:
-        params = load_params(params_path, overrides)
+        params = load_params(params_path, overrides, setup_name)
         params.runtime.device = resolve_device(params.runtime.device)
         accel.configure(os.environ.get(accel.ENV_VAR) or params.runtime.operators)
     except (ConfigError, accel.OperatorsUnavailable) as err:

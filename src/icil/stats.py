@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 
@@ -57,6 +59,13 @@ def summarise(
         keys = key if isinstance(key, tuple) else (key,)
         rows.append((*keys, mean, lo, hi, int((~failed).sum()), int(failed.sum())))
     return pd.DataFrame(rows, columns=[*by, *SUMMARY_COLUMNS])
+
+
+def format_ci(mean: float, lo: float, hi: float) -> str:
+    """``mean [lo, hi]`` with three decimals, ``n/a`` when nothing was averaged."""
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
 PAIR_KEYS = ["env", "n_traj", "repetition"]

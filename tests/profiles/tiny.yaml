@@ -30,6 +30,12 @@ studies:
   ablation_methods: [icil_no_inv]
   noise_n_traj: 1
   noise_sizes: [3, 6]
+  setup:                    # both machines, two compared set-ups and one switch, on CartPole
+    envs: [cartpole]
+    compared: [paper, released]
+    compared_methods: [bc, icil]
+    switches: [state_noise]
+    switch_methods: [bc]
 mimic:                      # a synthetic cohort of ~70 stays in the demo's file style
   methods: [bc, icil]
   repetitions: 2

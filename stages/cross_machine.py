@@ -1,0 +1,41 @@
+"""Stage `cross_machine`: the set-up study on two machines, cell by cell and claim by claim."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from icil import claims, setup_study
+from icil.stage import atomic_write_text, parse_args, repo_root, setup, write_json
+from icil.tracking import stage_run
+
+
+def main() -> None:
+    args = parse_args("Compare the set-up study's runs on two machines.", "setups", "out")
+    params = setup(args.params, args.set)
+    study, cfg = params.studies.setup, params.report
+    if len(study.machines) < 2:
+        raise SystemExit("error: params.yaml key 'studies.setup.machines': the comparison needs two machines, "
+                         f"got {study.machines}")
+    machines = (study.reference_machine, next(m for m in study.machines if m != study.reference_machine))
+    boot = claims.Boot(cfg.n_boot, cfg.confidence, cfg.seed)
+    setups = [*study.compared, *study.switches]
+    tables = {m: setup_study.read_study(Path(args.setups), m, study) for m in machines}
+    cells = setup_study.compare_machines(tables[machines[0]], tables[machines[1]], boot)
+    verdicts = {m: setup_study.study_verdicts(t, setups, cfg.near_expert, boot) for m, t in tables.items()}
+    out = Path(args.out)
+    atomic_write_text(out / "cross_machine.md", setup_study.cross_machine_markdown(cells, verdicts, machines, boot))
+    same = sum(a.verdict == b.verdict for a, b in zip(*verdicts.values()))
+    summary = {"machines": list(machines), "cells": len(cells), "cells_overlapping": int(cells["overlap"].sum()),
+               "max_abs_difference": float(cells["difference"].abs().max()),
+               "verdicts": len(verdicts[machines[0]]), "verdicts_same": same}
+    write_json(out / "cross_machine.json", summary)
+    with stage_run(params.tracking.enabled, repo_root(), "cross_machine", "cross_machine", {},
+                   params.tracking.experiment_prefix) as tracker:
+        tracker.log_metrics({k: v for k, v in summary.items() if k != "machines"})
+        tracker.log_artifact(out / "cross_machine.md")
+    print(f"cross_machine {machines[0]} vs {machines[1]}: {summary['cells_overlapping']} of {len(cells)} cells "
+          f"overlap, {same} of {summary['verdicts']} verdicts the same")
+
+
+if __name__ == "__main__":
+    main()
