@@ -328,33 +328,23 @@ stages:
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
 
-  setup_run:
+  setup_train:
     matrix:
       machine: ${studies.setup.machines}
       env: ${studies.setup.envs}
       setup: ${studies.setup.compared}
       method: ${studies.setup.compared_methods}
-    cmd:
-      - >-
-        python -m icil.machine ${item.machine} stages/train.py --env ${item.env} --method ${item.method}
-        --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
-        --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
-        --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
-      - >-
-        python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
-        --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
-        --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
-        --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    cmd: >-
+      python -m icil.machine ${item.machine} stages/train.py --env ${item.env} --method ${item.method}
+      --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
     deps:
       - stages/train.py
-      - stages/evaluate.py
       - src/icil/machine.py
       - src/icil/training.py
-      - src/icil/evaluation.py
       - src/icil/methods
       - src/icil/nn
-      - src/icil/envs
-      - src/icil/experts.py
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
@@ -362,7 +352,6 @@ stages:
       - src/icil/data/demos.py
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
-      - data/experts/${item.env}
     params:
       - grid.n_traj
       - grid.repetitions
@@ -370,12 +359,42 @@ stages:
       - train
       - methods.${item.method}
       - envs.${item.env}
+    outs:
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+
+  setup_evaluate:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.compared}
+      method: ${studies.setup.compared_methods}
+    cmd: >-
+      python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
+      --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
+      --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    deps:
+      - stages/evaluate.py
+      - src/icil/machine.py
+      - src/icil/evaluation.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/seeding.py
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - data/experts/${item.env}
+    params:
+      - envs.${item.env}
       - spurious
       - studies.setup.setups.${item.setup}
       - evaluate
+      - grid.seed
       - experts.random_baseline
+      - methods.${item.method}
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
       - runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
 
   # The set-up study (reproducibility): the released switches alone, the methods of studies.setup.switch_methods,
@@ -420,33 +439,23 @@ stages:
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
 
-  switch_run:
+  switch_train:
     matrix:
       machine: ${studies.setup.machines}
       env: ${studies.setup.envs}
       setup: ${studies.setup.switches}
       method: ${studies.setup.switch_methods}
-    cmd:
-      - >-
-        python -m icil.machine ${item.machine} stages/train.py --env ${item.env} --method ${item.method}
-        --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
-        --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
-        --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
-      - >-
-        python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
-        --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
-        --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
-        --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    cmd: >-
+      python -m icil.machine ${item.machine} stages/train.py --env ${item.env} --method ${item.method}
+      --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
+      --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
     deps:
       - stages/train.py
-      - stages/evaluate.py
       - src/icil/machine.py
       - src/icil/training.py
-      - src/icil/evaluation.py
       - src/icil/methods
       - src/icil/nn
-      - src/icil/envs
-      - src/icil/experts.py
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
@@ -454,7 +463,6 @@ stages:
       - src/icil/data/demos.py
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
-      - data/experts/${item.env}
     params:
       - grid.n_traj
       - grid.repetitions
@@ -462,12 +470,42 @@ stages:
       - train
       - methods.${item.method}
       - envs.${item.env}
+    outs:
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+
+  switch_evaluate:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.switches}
+      method: ${studies.setup.switch_methods}
+    cmd: >-
+      python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
+      --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
+      --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    deps:
+      - stages/evaluate.py
+      - src/icil/machine.py
+      - src/icil/evaluation.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/seeding.py
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - data/experts/${item.env}
+    params:
+      - envs.${item.env}
       - spurious
       - studies.setup.setups.${item.setup}
       - evaluate
+      - grid.seed
       - experts.random_baseline
+      - methods.${item.method}
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
       - runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
 
   report:

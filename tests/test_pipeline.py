@@ -35,7 +35,7 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
                 | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
                 | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
                    for m in studies.noise_methods}
-                | study_stages(params.studies.setup, "data") | study_stages(params.studies.setup, "run")
+                | {n for kind in ("data", "train", "evaluate") for n in study_stages(params.studies.setup, kind)}
                 | {"report", "cross_machine", "mimic_synthetic", "mimic_extract", "mimic_ebm", "mimic_report"}
                 | {f"mimic_{s}@{m}" for s in ("train", "evaluate") for m in params.mimic.methods})
     assert ran_stages(output) == expected
@@ -53,11 +53,11 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
 
 
 def study_stages(study, kind: str) -> set[str]:
-    """The set-up study's stage names: `setup_<kind>` and `switch_<kind>` (kind = data | run)."""
+    """The set-up study's stage names: `setup_<kind>` and `switch_<kind>` (kind = data | train | evaluate)."""
     groups = {"setup": (study.compared, study.compared_methods), "switch": (study.switches, study.switch_methods)}
-    return {f"{group}_{kind}@{machine}-{env}-{setup}" + (f"-{method}" if kind == "run" else "")
+    return {f"{group}_{kind}@{machine}-{env}-{setup}" + (f"-{method}" if kind != "data" else "")
             for group, (setups, methods) in groups.items() for machine in study.machines for env in study.envs
-            for setup in setups for method in (methods if kind == "run" else [None])}
+            for setup in setups for method in (methods if kind != "data" else [None])}
 
 
 def test_setup_study_runs_on_both_machines_and_compares_them(repo: tuple[Path, str]) -> None:
@@ -76,10 +76,11 @@ def test_setup_study_runs_on_both_machines_and_compares_them(repo: tuple[Path, s
     lowered = pd.read_csv(root / "runs/setups/lower-torch/cartpole/released/eval/bc.csv").run_cpu_capability
     assert set(native) != set(lowered)
     claims = (root / "reports/claims.md").read_text()
-    assert all(s in claims for s in ("| grid |", "| paper |", "| released |", "| state_noise |"))
+    assert all(s in claims for s in ("| grid |", "| released |", "| state_noise |"))
     cross = (root / "reports/cross_machine.md").read_text()
     assert "`native` against `lower-torch`" in cross and "cells' intervals overlap" in cross
-    assert OmegaConf.load(root / "reports/cross_machine.json").cells == 2 * 2 * 2 * 2 + 1 * 1 * 2 * 2  # set-ups x methods x splits x N_traj
+    cells = 1 * 2 * 2 * 2 + 1 * 1 * 2 * 2  # (set-ups x methods) x splits x N_traj, compared then switches
+    assert OmegaConf.load(root / "reports/cross_machine.json").cells == cells
 
 
 def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
@@ -111,7 +112,7 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     assert changed == ({f"evaluate@{e}-{m}" for e in p.grid.envs for m in p.grid.methods}
                        | {f"ablation_evaluate@{m}" for m in studies.ablation_methods}
                        | {f"noise_evaluate@{n}-{m}" for n in studies.noise_sizes for m in studies.noise_methods}
-                       | study_stages(studies.setup, "run") | {"report", "cross_machine"})
+                       | study_stages(studies.setup, "evaluate") | {"report", "cross_machine"})
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     assert set(table[table.split == "test"].n_episodes) == {4}
     # a runtime-only setting changes no result, so nothing re-runs

@@ -33,7 +33,7 @@ def read_study(root: Path, machine: str, study: SetupStudyConfig) -> pd.DataFram
     for env, setup, method in cells(study):
         path = root / machine / env / setup / "eval" / f"{method}.csv"
         if not path.exists():
-            raise SystemExit(f"error: set-up study output not found: {path} (run `dvc repro setup_run switch_run`)")
+            raise SystemExit(f"error: set-up study output not found: {path} (run `dvc repro setup_evaluate switch_evaluate`)")
         frames.append(pd.read_csv(path).assign(setup=setup, machine=machine))
     if not frames:
         raise SystemExit("error: params.yaml key 'studies.setup': the study has no cells")

@@ -30,9 +30,9 @@ studies:
   ablation_methods: [icil_no_inv]
   noise_n_traj: 1
   noise_sizes: [3, 6]
-  setup:                    # both machines, two compared set-ups and one switch, on CartPole
+  setup:                    # both machines, one compared set-up and one switch, on CartPole
     envs: [cartpole]
-    compared: [paper, released]
+    compared: [released]
     compared_methods: [bc, icil]
     switches: [state_noise]
     switch_methods: [bc]

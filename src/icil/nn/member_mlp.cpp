@@ -64,7 +64,7 @@ inline void tile(const float* __restrict__ a, int64_t as, int64_t ak, const floa
     for (int q = 0; q < Q; ++q) bv[q] = load(b + k * bs + q * kLanes);
 #pragma GCC unroll 8
     for (int r = 0; r < R; ++r) {
-      const vec av = vec{} + a[r * as + k * ak];
+      const float av = a[r * as + k * ak];  // a scalar operand: one broadcast load (vec{} + x would add)
 #pragma GCC unroll 8
       for (int q = 0; q < Q; ++q) acc[r][q] += av * bv[q];
     }
