@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
-from pipeline_utils import dvc, make_repo
+from pipeline_utils import dvc, make_repo, run
 
 pytestmark = pytest.mark.slow
 
@@ -98,6 +98,23 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
     curve = client.get_metric_history(child.info.run_id, "loss")
     assert len(curve) == 4 and sorted(m.step for m in curve) == [50, 100, 150, 200]
     assert client.get_experiment_by_name("icil/evaluate") is not None
+
+
+def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: Path) -> None:
+    """A clone holds dvc.lock but none of the outputs: `dvc repro --dry --allow-missing` reports the
+    committed results as up to date (plain `--dry` cannot hash the absent upstream outputs, DVC #9021),
+    and `dvc status` names the stages a changed key would re-run."""
+    root, _ = repo
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock"], root)
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "results"], root)
+    clone = tmp_path / "clone"
+    run(["git", "clone", "-q", str(root), str(clone)], tmp_path)
+    assert "Data and pipelines are up to date" in dvc("repro", "--dry", "--allow-missing", cwd=clone)
+    params = clone / "params.yaml"
+    params.write_text(params.read_text().replace("n_boot: 100", "n_boot: 50"))
+    assert "modified:           report" in dvc("status", "report", cwd=clone)
+    assert "modified:           report" in dvc("status", "cross_machine", cwd=clone)
+    assert "params.yaml" not in dvc("status", "train@cartpole-bc", cwd=clone)  # only its outputs are absent
 
 
 def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(repo: tuple[Path, str]) -> None:

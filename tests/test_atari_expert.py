@@ -1,0 +1,33 @@
+"""The resumable Atari expert trainer on the real emulator: a second call continues the first."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ale_py")
+
+from stable_baselines3 import PPO  # noqa: E402
+
+from icil.atari_expert import CHECKPOINT, PROGRESS, ZOO_ATARI_PPO, AtariExpertRun, train  # noqa: E402
+
+
+def test_training_resumes_from_its_checkpoint_on_the_whole_budgets_schedule(tmp_path: Path) -> None:
+    """Two calls of one 2048-step budget (one rollout of 8 x 128 steps each) end where one call would:
+    the second continues the first's checkpoint, and the learning rate falls linearly over both."""
+    out = tmp_path / "beamrider"
+    run = AtariExpertRun("BeamRiderNoFrameskip-v4", out, total_timesteps=2048, checkpoint_every=1024,
+                         steps_this_call=1024)
+    first = train(run)
+    assert [h["timesteps"] for h in first["history"]] == [1024]
+    after_first = PPO.load(str(out / CHECKPOINT), device="cpu")
+    assert after_first.policy.optimizer.param_groups[0]["lr"] == pytest.approx(ZOO_ATARI_PPO["learning_rate"] / 2)
+    resumed = train(run)
+    assert [h["timesteps"] for h in resumed["history"]] == [1024, 2048]
+    assert resumed["wall_seconds"] > first["wall_seconds"]
+    assert json.loads((out / PROGRESS).read_text()) == resumed
+    final = PPO.load(str(out / CHECKPOINT), device="cpu")
+    assert final.num_timesteps == 2048 and final.policy.optimizer.param_groups[0]["lr"] == 0.0
+    assert train(run)["history"] == resumed["history"]  # the budget is spent: nothing more runs
