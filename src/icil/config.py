@@ -86,14 +86,36 @@ class NetworkConfig:
     activation: str = bounded("elu", choices=ACTIVATION_CHOICES)
 
 
+MAX_ROTATION_DEGREES = 45.0
+
+
+@dataclass
+class AtariConfig:
+    """An Atari task (appendix E.1): SB3's Atari preprocessing, and the training environments' frames
+    rotated by ``train_angles`` (degrees, positive = to the left, counter-clockwise), the test
+    environment's by ``test_angle``; the expert always sees the unrotated frames."""
+
+    frame_skip: int = bounded(4, ge=1, doc="emulator frames per step (the last two max-pooled)")
+    screen_size: int = bounded(84, ge=16, doc="frames are resized to screen_size x screen_size, grey")
+    noop_max: int = bounded(30, ge=0, doc="up to this many no-op actions at an episode's start")
+    frame_stack: int = bounded(4, ge=1, doc="frames stacked into one observation (the expert's and the imitators')")
+    train_angles: list[float] = bounded([10.0, -10.0], doc="rotation of each training environment's frames")
+    test_angle: float = bounded(0.0, ge=-MAX_ROTATION_DEGREES, le=MAX_ROTATION_DEGREES)
+    rotate: str = bounded("preprocessed", choices=("preprocessed", "raw"),
+                          doc="rotate the 84x84 grey frame, or the raw 210x160 RGB frame before preprocessing")
+    fill: int = bounded(0, ge=0, le=255, doc="grey level of the corners a rotation uncovers")
+
+
 @dataclass
 class EnvConfig:
     """One task. ``encoder`` / ``decoder`` describe the convolutional networks of a task whose
-    observations are frames; a task of vector observations leaves them null."""
+    observations are frames; a task of vector observations leaves them null; ``atari`` makes it an
+    Atari task with rotated training environments."""
 
     gym_id: str = "CartPole-v1"
     encoder: Optional[EncoderConfig] = None
     decoder: Optional[DecoderConfig] = None
+    atari: Optional[AtariConfig] = None
 
 
 @dataclass

@@ -14,6 +14,7 @@ from typing import Any
 from icil.config import (
     ConfigError,
     DemosConfig,
+    MAX_ROTATION_DEGREES,
     EBMConfig,
     EnvConfig,
     EvaluateConfig,
@@ -138,6 +139,7 @@ def _cross_check(p: Params) -> None:
         for i, method in enumerate(getattr(p.studies, key)):
             if method not in p.methods:
                 raise ConfigError(f"params.yaml key 'studies.{key}[{i}]': {method!r} has no section under 'methods'")
+    _check_atari(p)
     _check_setup_study(p)
     for i, n in enumerate(p.grid.n_traj):
         if n < 1:
@@ -192,3 +194,16 @@ def _check_setup_study(p: Params) -> None:
     if study.machines and study.reference_machine not in study.machines:
         raise ConfigError(f"params.yaml key '{key}.reference_machine': {study.reference_machine!r} is not one of "
                           f"'{key}.machines' {study.machines}")
+
+
+def _check_atari(p: Params) -> None:
+    for name, env in p.envs.items():
+        if env.atari is None:
+            continue
+        key = f"envs.{name}.atari.train_angles"
+        if len(env.atari.train_angles) < 2:
+            raise ConfigError(f"params.yaml key '{key}': need at least 2 training environments")
+        for i, angle in enumerate(env.atari.train_angles):
+            if abs(angle) > MAX_ROTATION_DEGREES:
+                raise ConfigError(f"params.yaml key '{key}[{i}]': {angle} is outside "
+                                  f"[-{MAX_ROTATION_DEGREES}, {MAX_ROTATION_DEGREES}] degrees")

@@ -1,0 +1,94 @@
+"""Atari tasks (BeamRider, appendix E.1): SB3's Atari preprocessing, with two views of every step.
+
+The environment steps the emulator as SB3's ``AtariWrapper`` does (no-op starts, ``frame_skip``
+frames per action with the last two max-pooled, FIRE on reset where the game has it; no episodic
+life and no reward clipping, so an episode is a whole game and its return the game score) and
+returns the frame an imitator sees, rotated by the environment's angle, while ``info["expert_obs"]``
+holds the unrotated frame the expert acts on. Both are [screen, screen] uint8, grey, made by SB3's
+``WarpFrame`` (the expert's training preprocessing); stacking ``frame_stack`` of them is the
+caller's (the demonstrations store one frame per step).
+
+``rotate: preprocessed`` turns the grey frame; ``rotate: raw`` turns the RGB frame before it is
+preprocessed. The corners a rotation uncovers take the grey level ``fill``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from icil.config import AtariConfig
+
+
+def rotate_frame(frame: np.ndarray, degrees: float, fill: int) -> np.ndarray:
+    """``frame`` [H, W] or [H, W, C] uint8 turned by ``degrees`` about its centre (positive = to the
+    left, counter-clockwise), bilinear, uncovered pixels ``fill``; the same shape and dtype."""
+    import cv2
+
+    if degrees == 0.0:
+        return frame.copy()
+    h, w = frame.shape[:2]
+    matrix = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), degrees, 1.0)
+    border = (fill,) * (frame.shape[2] if frame.ndim == 3 else 1)
+    return cv2.warpAffine(frame, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=border)
+
+
+def require_ale() -> None:
+    """Register the ALE environments; a missing ale-py stops with the package to install."""
+    try:
+        import ale_py
+    except ImportError:
+        raise RuntimeError("Atari tasks need the package ale-py (pinned in constraints.txt: "
+                           "pip install -c constraints.txt ale-py opencv-python-headless)") from None
+    gym.register_envs(ale_py)
+
+
+class RotatedViews(gym.Wrapper):
+    """Preprocessed frames of a max-pooled, frame-skipped Atari env: the imitator's view rotated by
+    ``degrees`` as the observation, the expert's unrotated view in ``info["expert_obs"]``."""
+
+    def __init__(self, env: gym.Env, config: AtariConfig, degrees: float) -> None:
+        from stable_baselines3.common.atari_wrappers import WarpFrame
+
+        super().__init__(env)
+        self.config, self.degrees = config, float(degrees)
+        self._warp = WarpFrame(env, config.screen_size, config.screen_size)
+        size = config.screen_size
+        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
+
+    def _views(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        expert = self._warp.observation(raw)[:, :, 0]
+        if cfg.rotate == "raw":
+            shown = self._warp.observation(rotate_frame(raw, self.degrees, cfg.fill))[:, :, 0]
+        else:
+            shown = rotate_frame(expert, self.degrees, cfg.fill)
+        return shown, expert
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        raw, info = self.env.reset(**kwargs)
+        shown, info["expert_obs"] = self._views(raw)
+        return shown, info
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        raw, reward, terminated, truncated, info = self.env.step(action)
+        shown, info["expert_obs"] = self._views(raw)
+        return shown, reward, terminated, truncated, info
+
+
+def make_atari_env(gym_id: str, config: AtariConfig, degrees: float) -> gym.Env:
+    """One environment of an Atari task whose frames are turned by ``degrees`` (see the module)."""
+    from stable_baselines3.common.atari_wrappers import FireResetEnv, MaxAndSkipEnv, NoopResetEnv
+
+    require_ale()
+    env = gym.make(gym_id)
+    if config.noop_max > 0:
+        env = NoopResetEnv(env, noop_max=config.noop_max)
+    if config.frame_skip > 1:
+        env = MaxAndSkipEnv(env, skip=config.frame_skip)
+    if "FIRE" in env.unwrapped.get_action_meanings():
+        env = FireResetEnv(env)
+    return RotatedViews(env, config, degrees)

@@ -1,0 +1,94 @@
+"""BeamRider's rotated environments: the rotation itself on synthetic frames, and the real emulator's
+two views (the imitator's rotated frame, the expert's unrotated one)."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from conftest import REPO
+
+from icil.config import AtariConfig, ConfigError
+from icil.envs.atari import make_atari_env, require_ale, rotate_frame
+from icil.params import load_params
+
+
+def blob(h: int = 84, w: int = 84, dx: int = 20, dy: int = 0) -> np.ndarray:
+    frame = np.zeros((h, w), np.uint8)
+    cy, cx = (h - 1) / 2, (w - 1) / 2
+    frame[int(round(cy + dy)) - 1:int(round(cy + dy)) + 2, int(round(cx + dx)) - 1:int(round(cx + dx)) + 2] = 255
+    return frame
+
+
+@pytest.mark.parametrize("degrees", [10.0, -10.0, 90.0])
+def test_a_rotation_turns_the_frame_about_its_centre_to_the_left(degrees: float) -> None:
+    turned = rotate_frame(blob(), degrees, fill=0)
+    assert turned.shape == (84, 84) and turned.dtype == np.uint8
+    y, x = np.unravel_index(np.argmax(turned), turned.shape)
+    cy = cx = 83 / 2
+    angle = math.radians(degrees)  # counter-clockwise on screen: image y points down
+    expected = (cy - 20 * math.sin(angle), cx + 20 * math.cos(angle))
+    assert abs(y - expected[0]) <= 1.5 and abs(x - expected[1]) <= 1.5
+
+
+def test_uncovered_corners_take_the_fill_and_zero_degrees_is_the_frame() -> None:
+    frame = np.full((84, 84), 100, np.uint8)
+    turned = rotate_frame(frame, 10.0, fill=7)
+    assert turned[0, 0] == 7 and turned[42, 42] == 100
+    assert np.array_equal(rotate_frame(frame, 0.0, fill=7), frame)
+    rgb = np.full((210, 160, 3), 50, np.uint8)
+    assert rotate_frame(rgb, -10.0, fill=3)[0, 0].tolist() == [3, 3, 3]
+
+
+def test_an_angle_out_of_range_names_the_key(tmp_path) -> None:
+    data = yaml.safe_load((REPO / "params.yaml").read_text())
+    data["envs"]["beamrider"] = {"gym_id": "BeamRiderNoFrameskip-v4", "atari": {"train_angles": [10.0, -60.0]}}
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"'envs.beamrider.atari.train_angles\[1\]'"):
+        load_params(path)
+    data["envs"]["beamrider"]["atari"] = {"rotate": "sideways"}
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match="'envs.beamrider.atari.rotate'"):
+        load_params(path)
+
+
+def test_a_missing_ale_py_names_the_package(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ale_py", None)
+    with pytest.raises(RuntimeError, match="ale-py"):
+        require_ale()
+
+
+@pytest.mark.parametrize("rotate", ["preprocessed", "raw"])
+def test_the_emulators_two_views(rotate: str) -> None:
+    """The test environment (0 degrees) shows the expert's frame; a training environment shows it
+    turned by its angle (exactly, for a rotated grey frame; roughly, for a rotated raw frame: the
+    210 x 160 frame turned and then squeezed to 84 x 84 is not the squeezed frame turned)."""
+    pytest.importorskip("ale_py")
+    config = AtariConfig(rotate=rotate, noop_max=0)
+    test_env, train_env = (make_atari_env("BeamRiderNoFrameskip-v4", config, d) for d in (0.0, 10.0))
+    try:
+        for env in (test_env, train_env):
+            env.action_space.seed(0)
+        (shown0, info0), (shown, info) = test_env.reset(seed=1), train_env.reset(seed=1)
+        for _ in range(30):
+            action = int(train_env.action_space.sample())
+            shown0, _, _, _, info0 = test_env.step(action)
+            shown, _, _, _, info = train_env.step(action)
+    finally:
+        test_env.close()
+        train_env.close()
+    assert shown.shape == (84, 84) and shown.dtype == np.uint8
+    assert np.array_equal(shown0, info0["expert_obs"])
+    assert np.array_equal(info["expert_obs"], info0["expert_obs"])  # same seed, same actions: same game
+    turned = rotate_frame(info["expert_obs"], 10.0, config.fill)
+    if rotate == "preprocessed":
+        assert np.array_equal(shown, turned)
+    else:
+        inner = (slice(12, 72), slice(12, 72))
+        error_turned = np.abs(shown[inner].astype(int) - turned[inner]).mean()
+        error_plain = np.abs(shown[inner].astype(int) - info["expert_obs"][inner]).mean()
+        assert error_turned < 0.75 * error_plain
