@@ -100,6 +100,7 @@ stages:
     cmd: >-
       python stages/evaluate.py --env ${item.env} --method ${item.method} --model runs/train/${item.env}/${item.method}
       --experts data/experts/${item.env} --out runs/eval/${item.env}/${item.method}.csv
+      --metrics metrics/${item.env}/${item.method}.json
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
@@ -121,6 +122,9 @@ stages:
       - methods.${item.method}
     outs:
       - runs/eval/${item.env}/${item.method}.csv
+    metrics:
+      - metrics/${item.env}/${item.method}.json:
+          cache: false
 
   # Figure 5: ICIL's ablation variants (methods entries with `variant_of: icil`) on one task.
   ablation_train:
@@ -549,6 +553,8 @@ stages:
       - reports/setup_study.md:
           cache: false
       - reports/claims.md:
+          cache: false
+      - reports/summary.csv:
           cache: false
     metrics:
       - reports/metrics.json:

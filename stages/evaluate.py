@@ -19,14 +19,24 @@ from icil.stage import (
     read_json,
     repo_root,
     setup,
+    write_json,
 )
 from icil.tracking import ChildRun, flatten, stage_run
 from icil.training import load_checkpoint, select_state
 
 
+def slice_metrics(table: pd.DataFrame) -> dict[str, float]:
+    """The slice's DVC metrics: mean scaled return per environment and the test action match, over
+    the members that did not fail (4 decimals)."""
+    ok = table[~table.failed]
+    out = {f"{split}_return": round(float(part.scaled_return.mean()), 4) for split, part in ok.groupby("split")}
+    out["test_action_match"] = round(float(ok[ok.split == "test"].action_match.mean()), 4)
+    return out
+
+
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
-                      "out", setups=True)
+                      "out", setups=True, optional=("metrics",))
     params = setup(args.params, args.set, args.setup)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
@@ -89,6 +99,8 @@ def main() -> None:
     table = table.assign(**provenance_columns(params))
     out = Path(args.out)
     atomic_write_text(out, table.to_csv(index=False))
+    if args.metrics:
+        write_json(Path(args.metrics), slice_metrics(table))
 
     tags = {"env": args.env, "method": args.method}
     with stage_run(params.tracking.enabled, repo_root(), "evaluate", f"evaluate@{args.env}-{args.method}", tags,

@@ -21,7 +21,7 @@ from icil.tracking import stage_run
 
 OUTPUTS = ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
            "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md", "ebm_diagnostics.md",
-           "setup_study.md", "claims.md", "metrics.json")
+           "setup_study.md", "claims.md", "metrics.json", "summary.csv")
 
 
 def read_csvs(paths: list[Path]) -> pd.DataFrame:
@@ -129,6 +129,7 @@ def main() -> None:
                       "(N_traj, repetition); see `src/icil/claims.py` for each test.\n\n"
                       + claims.verdicts_markdown(verdicts, figures.env_label))
     write_json(out / "metrics.json", figures.summary_metrics(df, **boot))
+    atomic_write_text(out / "summary.csv", figures.summary_table(with_ablation, **boot).to_csv(index=False))
     with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},
                    params.tracking.experiment_prefix) as tracker:
         for name in OUTPUTS:

@@ -170,20 +170,23 @@ def test_summary_markdown(df: pd.DataFrame) -> None:
     assert md.count("Failed members") == 1
 
 
-def test_summary_metrics_match_summarise(df: pd.DataFrame) -> None:
+def test_summary_metrics_are_two_headline_numbers_per_slice(df: pd.DataFrame) -> None:
     metrics = figures.summary_metrics(df, N_BOOT, 0.95, seed=0)
     json.dumps(metrics, allow_nan=False)
+    assert {k for e in metrics.values() for v in e.values() for k in v} == {"test_return", "test_return_ntraj20"}
+    test = df[(df["split"] == "test") & ~df["failed"]]
+    bc = test[(test.env == "cartpole") & (test.method == "bc")]
+    assert metrics["cartpole"]["bc"] == {"test_return": round(bc.scaled_return.mean(), 4),
+                                         "test_return_ntraj20": round(bc[bc.n_traj == 20].scaled_return.mean(), 4)}
+    table = figures.summary_table(df, N_BOOT, 0.95, seed=0)
     s = summarise(df[df["split"] == "test"], ["env", "method", "n_traj"], "scaled_return", N_BOOT, 0.95, 0)
-    assert sum(len(v) for e in metrics.values() for v in e.values()) == len(s)
-    for r in s.itertuples(index=False):
-        leaf = metrics[r.env][r.method][f"n_traj={r.n_traj}"]
-        assert leaf == {"scaled_test_return": r.mean, "ci_low": r.lo, "ci_high": r.hi}
+    pd.testing.assert_frame_equal(table, s)
 
 
-def test_summary_metrics_all_failed_cell_is_none(df: pd.DataFrame) -> None:
-    broken = df.assign(failed=df["failed"] | ((df["env"] == "cartpole") & (df["n_traj"] == 1)))
-    leaf = figures.summary_metrics(broken, N_BOOT, 0.95, seed=0)["cartpole"]["bc"]["n_traj=1"]
-    assert leaf == {"scaled_test_return": None, "ci_low": None, "ci_high": None}
+def test_summary_metrics_all_failed_slice_is_none(df: pd.DataFrame) -> None:
+    broken = df.assign(failed=df["failed"] | ((df["env"] == "cartpole") & (df["n_traj"] == 20)))
+    leaf = figures.summary_metrics(broken, N_BOOT, 0.95, seed=0)["cartpole"]["bc"]
+    assert leaf["test_return_ntraj20"] is None and leaf["test_return"] is not None
     assert "n/a" in figures.summary_markdown(broken, N_BOOT, 0.95, seed=0)
 
 

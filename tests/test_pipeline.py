@@ -48,6 +48,9 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
     assert len(table) == 2 * members and set(table.split) == {"test", "train"}
     assert table.scaled_return.notna().all()
     assert "CartPole" in (root / "reports/table3.md").read_text()
+    slice_metrics = OmegaConf.load(root / "metrics/cartpole/bc.json")
+    assert set(slice_metrics) == {"test_return", "train_return", "test_action_match"}
+    assert len(pd.read_csv(root / "reports/summary.csv")) >= len(envs) * len(methods) * len(params.grid.n_traj)
     mimic = (root / "reports/mimic_table.md").read_text()
     assert "SYNTHETIC" in mimic and "ICIL (paper)" in mimic and "0.855" in mimic
 
@@ -105,7 +108,7 @@ def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: 
     committed results as up to date (plain `--dry` cannot hash the absent upstream outputs, DVC #9021),
     and `dvc status` names the stages a changed key would re-run."""
     root, _ = repo
-    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock"], root)
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock", "metrics", "reports"], root)
     run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "results"], root)
     clone = tmp_path / "clone"
     run(["git", "clone", "-q", str(root), str(clone)], tmp_path)
@@ -132,6 +135,8 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
                        | study_stages(studies.setup, "evaluate") | {"report", "cross_machine"})
     table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
     assert set(table[table.split == "test"].n_episodes) == {4}
+    diff = dvc("metrics", "diff", cwd=root)  # against the commit of the fresh-clone test
+    assert "metrics/cartpole/bc.json" in diff and "test_return" in diff
     # a runtime-only setting changes no result, so nothing re-runs
     params.write_text(params.read_text().replace("workers: 1", "workers: 2"))
     assert ran_stages(dvc("repro", cwd=root)) == set()

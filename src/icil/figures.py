@@ -438,15 +438,26 @@ def comparison_markdown(
 def summary_metrics(
     df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
 ) -> dict:
-    """Nested JSON-able dict ``{env: {method: {"n_traj=<k>": {...}}}}`` for DVC metrics.
-
-    Each leaf holds ``scaled_test_return``, ``ci_low`` and ``ci_high``, ``None`` where every
-    member of the cell failed.
-    """
+    """DVC's headline metrics ``{env: {method: {"test_return": ..., "test_return_ntraj<k>": ...}}}``:
+    the mean scaled test return over every member of the slice and at its largest N_traj (4 decimals,
+    ``None`` where every member failed). The cells with their intervals: :func:`summary_table`."""
     out: dict = {}
-    for r in _test_summary(df, VALUE, n_boot, confidence, seed).itertuples(index=False):
-        leaf = {"scaled_test_return": r.mean, "ci_low": r.lo, "ci_high": r.hi}
-        out.setdefault(str(r.env), {}).setdefault(str(r.method), {})[f"n_traj={int(r.n_traj)}"] = {
-            k: None if math.isnan(v) else float(v) for k, v in leaf.items()
-        }
+    test = df[df["split"] == "test"]
+    for (env, method), part in test.groupby(["env", "method"]):
+        largest = int(part["n_traj"].max())
+        ok = part[~part["failed"].astype(bool)]
+        out.setdefault(str(env), {})[str(method)] = {
+            "test_return": _rounded(ok[VALUE].mean()),
+            f"test_return_ntraj{largest}": _rounded(ok.loc[ok["n_traj"] == largest, VALUE].mean())}
     return out
+
+
+def summary_table(
+    df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+) -> pd.DataFrame:
+    """Every (env, method, n_traj) cell of the test split: mean scaled return, its interval, members."""
+    return _test_summary(df, VALUE, n_boot, confidence, seed)
+
+
+def _rounded(value: float) -> float | None:
+    return None if math.isnan(value) else round(float(value), 4)

@@ -56,13 +56,16 @@ def load_demos(path: Path) -> Demonstrations:
         raise SystemExit(f"error: {err}") from None
 
 
-def parse_args(description: str, *flags: str, argv: list[str] | None = None,
-               setups: bool = False) -> argparse.Namespace:
-    """``flags`` are required ``--name value`` options; ``--params`` defaults to params.yaml; with
-    ``setups``, ``--setup NAME`` applies a set-up of the set-up study to ``spurious``."""
+def parse_args(description: str, *flags: str, argv: list[str] | None = None, setups: bool = False,
+               optional: tuple[str, ...] = ()) -> argparse.Namespace:
+    """``flags`` are required ``--name value`` options, ``optional`` ones default to None; ``--params``
+    defaults to params.yaml; with ``setups``, ``--setup NAME`` applies a set-up of the set-up study to
+    ``spurious``."""
     parser = argparse.ArgumentParser(description=description)
     for flag in flags:
         parser.add_argument(f"--{flag}", required=True)
+    for flag in optional:
+        parser.add_argument(f"--{flag}", default=None)
     if setups:
         parser.add_argument("--setup", default=None, metavar="NAME",
                             help="a set-up of studies.setup.setups whose overrides replace spurious keys")
