@@ -100,6 +100,15 @@ def test_batched_mlp_runs_our_operator_on_the_cpu(ours) -> None:
         assert not type(net(torch.randn(2, 8, 7)).grad_fn).__name__.startswith("_MemberMLP")
 
 
+def test_a_first_use_under_inference_mode_keeps_our_operators(ours) -> None:
+    """An evaluation worker's first network call runs under inference_mode: the self-check still runs."""
+    accel.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with torch.inference_mode():
+            assert accel.configure("auto") == "ours"
+
+
 def test_torch_mode_never_builds() -> None:
     accel.reset()
     try:

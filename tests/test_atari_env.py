@@ -92,3 +92,51 @@ def test_the_emulators_two_views(rotate: str) -> None:
         error_turned = np.abs(shown[inner].astype(int) - turned[inner]).mean()
         error_plain = np.abs(shown[inner].astype(int) - info["expert_obs"][inner]).mean()
         assert error_turned < 0.75 * error_plain
+
+
+def test_a_pool_stacks_both_views_and_freezes_ended_slots() -> None:
+    pytest.importorskip("ale_py")
+    from icil.envs.atari import AtariPoolEnv
+
+    env = AtariPoolEnv("BeamRiderNoFrameskip-v4", AtariConfig(max_episode_steps=20, noop_max=0), 10.0, 2)
+    try:
+        states = env.reset(np.array([3, 4]))
+        assert states.shape == (2, 4, 84, 84) and states.dtype == np.uint8
+        assert np.array_equal(env.shown(), np.stack([[rotate_frame(f, 10.0, 0) for f in s] for s in states]))
+        assert all(np.array_equal(states[i, 0], states[i, 3]) for i in range(2))  # a fresh stack: one frame
+        previous = states
+        for t in range(20):
+            states, rewards, terminated, truncated = env.step(np.array([1, 2]))
+            if t < 19:
+                assert np.array_equal(states[:, :3], previous[:, 1:])  # the stack moves on by one frame
+            previous = states
+        assert truncated.all() and not terminated.any()
+        frozen, rewards, _, truncated = env.step(np.array([1, 2]))
+        assert np.array_equal(frozen, states) and not rewards.any() and truncated.all()
+    finally:
+        env.close()
+
+
+def test_table3_and_an_image_expert_on_stacked_frames(tmp_path) -> None:
+    pytest.importorskip("ale_py")
+    from stable_baselines3 import PPO
+
+    from icil.atari_expert import make_env
+    from icil.config import EncoderConfig, NetworkConfig
+    from icil.experts import ExpertPolicy
+    from icil.table3 import atari_table3_row
+
+    venv = make_env("BeamRiderNoFrameskip-v4", 1, 0)
+    PPO("CnnPolicy", venv, n_steps=8, device="cpu").save(str(tmp_path / "model.zip"))
+    venv.close()
+    expert = ExpertPolicy.load(tmp_path / "model.zip")
+    assert expert.obs_shape == (4, 84, 84)
+    actions = expert.act(np.zeros((3, 4, 84, 84), np.uint8))
+    assert actions.shape == (3,) and actions.dtype == np.int64
+    with pytest.raises(ValueError, match="frames must have shape"):
+        expert.act(np.zeros((3, 84, 84, 4), np.uint8))
+    config = AtariConfig(max_episode_steps=30, noop_max=0)
+    row = atari_table3_row("BeamRiderNoFrameskip-v4", config, lambda f, a: expert.act(f), 4, 2,
+                           NetworkConfig([64], "relu"), EncoderConfig(), 0)
+    assert set(row) == {"expert", "untrained_network", "uniform"}
+    assert all(r["episodes"] == 4 and r["mean"] >= 0 for r in row.values())

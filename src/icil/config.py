@@ -104,6 +104,7 @@ class AtariConfig:
     rotate: str = bounded("preprocessed", choices=("preprocessed", "raw"),
                           doc="rotate the 84x84 grey frame, or the raw 210x160 RGB frame before preprocessing")
     fill: int = bounded(0, ge=0, le=255, doc="grey level of the corners a rotation uncovers")
+    max_episode_steps: int = bounded(27_000, ge=1, doc="steps before an episode is cut (108k frames, as SB3's zoo)")
 
 
 @dataclass

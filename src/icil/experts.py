@@ -328,15 +328,12 @@ def safe_custom_objects(model_path: Path, algo: type[BaseAlgorithm]) -> dict[str
 
     with zipfile.ZipFile(model_path) as archive:
         data = json.loads(archive.read("data"))
-    policy = {DQN: "stable_baselines3.dqn.policies.DQNPolicy", PPO: "stable_baselines3.common.policies.ActorCriticPolicy"}
     objects: dict[str, Any] = {}
     for key, item in data.items():
         if not (isinstance(item, dict) and ":serialized:" in item):
             continue
         if key == "policy_class":
-            objects[key] = algo.policy_aliases["MlpPolicy"]
-            if f"{item.get('__module__')}.{objects[key].__name__}" != policy[algo]:
-                raise ValueError(f"{model_path}: policy {item.get('__module__')} is not {policy[algo]}")
+            objects[key] = _policy_class(model_path, algo, item[":serialized:"])
         elif key in TRAINING_ONLY_DATA:
             objects[key] = _training_only_placeholder(key)
         elif key in UNPICKLED_DATA:
@@ -347,6 +344,23 @@ def safe_custom_objects(model_path: Path, algo: type[BaseAlgorithm]) -> dict[str
         else:
             raise ValueError(f"{model_path}: entry {key!r} would need arbitrary unpickling; refused")
     return objects
+
+
+def _policy_class(model_path: Path, algo: type[BaseAlgorithm], serialized: str) -> type:
+    """The algorithm's own MLP or CNN policy class that ``serialized`` (a pickled class reference) names,
+    read from the pickle's opcodes without running it; any other class is refused."""
+    import base64
+    import pickletools
+
+    try:
+        names = [arg for op, arg, _ in pickletools.genops(base64.b64decode(serialized)) if isinstance(arg, str)]
+    except Exception as err:
+        raise ValueError(f"{model_path}: unreadable policy class ({err})") from None
+    for alias in ("MlpPolicy", "CnnPolicy"):
+        cls = algo.policy_aliases[alias]
+        if names[-2:] == [cls.__module__, cls.__name__]:
+            return cls
+    raise ValueError(f"{model_path}: policy {'.'.join(names[-2:])} is not {algo.__name__}'s MlpPolicy or CnnPolicy")
 
 
 def _detect_algo(model_path: Path) -> type[BaseAlgorithm]:
@@ -404,8 +418,22 @@ class ExpertPolicy:
                 raise ValueError(f"{vecnormalize_path}: holds {type(vecnormalize).__name__}, not VecNormalize")
         return cls(model, vecnormalize)
 
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        """The shape of one observation: (S,) for a raw state, (k, H, W) for stacked frames."""
+        return tuple(int(d) for d in self.model.observation_space.shape)
+
     def act(self, states: np.ndarray) -> np.ndarray:
-        """Raw states float [N, S] -> deterministic actions int64 [N] (one batched forward pass)."""
+        """Raw states float [N, S] (or stacked frames uint8 [N, k, H, W] for an image expert) ->
+        deterministic actions int64 [N] (one batched forward pass)."""
+        if len(self.obs_shape) == 3:
+            frames = np.asarray(states, dtype=np.uint8)
+            if frames.shape[1:] != self.obs_shape:
+                raise ValueError(f"frames must have shape [N, {', '.join(map(str, self.obs_shape))}], "
+                                 f"got {frames.shape}")
+            with torch.inference_mode():
+                actions, _ = self.model.policy.predict(frames, deterministic=True)
+            return np.asarray(actions, dtype=np.int64).reshape(len(frames))
         states = np.asarray(states, dtype=np.float32)
         if states.ndim != 2 or states.shape[1] != self.state_dim:
             raise ValueError(f"states must have shape [N, {self.state_dim}], got {states.shape}")

@@ -13,9 +13,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from icil.config import AtariConfig, EncoderConfig, NetworkConfig
 from icil.envs.registry import make_batch_env, task_info
 from icil.envs.rollout import rollout
 from icil.nn.batched import BatchedMLP, member_generators
+from icil.nn.factory import MemberNetwork
 from icil.seeding import derive_seed, episode_seeds
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -85,3 +87,40 @@ def table3_row(env_id: str, expert: Policy, episodes: int, n_nets: int, hidden: 
         "uniform": measure(env_id, uniform_policy(info.n_actions, derive_seed(seed, "uniform")),
                            episodes, seeds).as_dict(),
     }
+
+
+def untrained_frame_policy(n_actions: int, frame_shape: tuple[int, int, int], n_nets: int, per_net: int,
+                           network: NetworkConfig, encoder: EncoderConfig, seed: int) -> Policy:
+    """Greedy actions of ``n_nets`` freshly initialised frame policies (the task's convolutional encoder,
+    then ``network``), ``per_net`` slots each; frames uint8 [n, k, H, W] are scaled to [0, 1]."""
+    seeds = [derive_seed(seed, "untrained-net", i) for i in range(n_nets)]
+    nets = MemberNetwork(frame_shape, (n_actions,), network, member_generators(seeds), encoder=encoder)
+
+    @torch.inference_mode()
+    def act(frames: np.ndarray, active: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(frames, dtype=torch.float32).reshape(n_nets, per_net, *frame_shape) / 255.0
+        return nets(x).argmax(-1).reshape(-1).numpy()
+
+    return act
+
+
+def atari_table3_row(gym_id: str, config: AtariConfig, expert: Policy, episodes: int, n_nets: int,
+                     network: NetworkConfig, encoder: EncoderConfig, seed: int) -> dict[str, dict[str, float]]:
+    """Table 3 for an Atari task: expert, untrained-network and uniform-action game scores, each over
+    ``episodes`` whole games in the unrotated (expert's) view."""
+    from icil.envs.atari import AtariPoolEnv
+
+    if episodes % n_nets:
+        raise ValueError(f"experts.table3_episodes={episodes} must be a multiple of experts.untrained_nets={n_nets}")
+    seeds = episode_seeds(seed, gym_id, "table3", count=episodes)
+    env = AtariPoolEnv(gym_id, config, 0.0, episodes)
+    try:
+        shape = env.frame_shape
+        policies = {
+            "expert": (expert, 1),
+            "untrained_network": (untrained_frame_policy(env.n_actions, shape, n_nets, episodes // n_nets, network,
+                                                         encoder, seed), n_nets),
+            "uniform": (uniform_policy(env.n_actions, derive_seed(seed, "uniform")), 1)}
+        return {who: _stats(rollout(env, policy, seeds).returns, n).as_dict() for who, (policy, n) in policies.items()}
+    finally:
+        env.close()

@@ -10,6 +10,10 @@ caller's (the demonstrations store one frame per step).
 
 ``rotate: preprocessed`` turns the grey frame; ``rotate: raw`` turns the RGB frame before it is
 preprocessed. The corners a rotation uncovers take the grey level ``fill``.
+
+:class:`AtariPoolEnv` runs ``n`` such environments as a :class:`~icil.envs.batch_env.BatchEnv`
+whose states are the expert's stacked frames [n, k, H, W] uint8; :meth:`AtariPoolEnv.shown` gives
+the imitators' stacked (rotated) frames of the same steps.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from icil.config import AtariConfig
+from icil.envs.batch_env import StepResult
 
 
 def rotate_frame(frame: np.ndarray, degrees: float, fill: int) -> np.ndarray:
@@ -92,3 +97,62 @@ def make_atari_env(gym_id: str, config: AtariConfig, degrees: float) -> gym.Env:
     if "FIRE" in env.unwrapped.get_action_meanings():
         env = FireResetEnv(env)
     return RotatedViews(env, config, degrees)
+
+
+class AtariPoolEnv:
+    """``n`` single-episode slots of one Atari environment (frames turned by ``degrees``), stepped in a
+    Python loop on the active slots; frozen slots keep their frames and flags (the BatchEnv rules)."""
+
+    def __init__(self, gym_id: str, config: AtariConfig, degrees: float, n: int) -> None:
+        self.n, self.config = n, config
+        self._envs = [gym.wrappers.TimeLimit(make_atari_env(gym_id, config, degrees), config.max_episode_steps)
+                      for _ in range(n)]
+        self.n_actions = int(self._envs[0].action_space.n)
+        self.max_steps = config.max_episode_steps
+        k, size = config.frame_stack, config.screen_size
+        self.frame_shape = (k, size, size)
+        self._expert = np.zeros((n, k, size, size), np.uint8)
+        self._shown = np.zeros((n, k, size, size), np.uint8)
+        self._terminated = np.zeros(n, dtype=bool)
+        self._truncated = np.zeros(n, dtype=bool)
+
+    def _push(self, i: int, shown: np.ndarray, expert: np.ndarray, fresh: bool) -> None:
+        """Append slot ``i``'s newest frames to its stacks (a fresh episode fills the stack with them)."""
+        for stack, frame in ((self._shown, shown), (self._expert, expert)):
+            if fresh:
+                stack[i] = frame
+            else:
+                stack[i, :-1] = stack[i, 1:]
+                stack[i, -1] = frame
+
+    def reset(self, seeds: np.ndarray) -> np.ndarray:
+        """seeds int64 [n] -> the expert's stacked frames uint8 [n, k, H, W]."""
+        seeds = np.asarray(seeds, dtype=np.int64)
+        if seeds.shape != (self.n,):
+            raise ValueError(f"expected {self.n} seeds, got shape {seeds.shape}")
+        for i, (env, seed) in enumerate(zip(self._envs, seeds)):
+            env.action_space.seed(int(seed))
+            shown, info = env.reset(seed=int(seed))
+            self._push(i, shown, info["expert_obs"], fresh=True)
+        self._terminated[:] = False
+        self._truncated[:] = False
+        return self._expert.copy()
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """actions int64 [n] -> (expert frames [n, k, H, W], rewards [n], terminated [n], truncated [n])."""
+        rewards = np.zeros(self.n)
+        for i in np.flatnonzero(~(self._terminated | self._truncated)):
+            shown, reward, terminated, truncated, info = self._envs[i].step(int(actions[i]))
+            self._push(i, shown, info["expert_obs"], fresh=False)
+            rewards[i] = reward
+            self._terminated[i] = terminated
+            self._truncated[i] = truncated
+        return self._expert.copy(), rewards, self._terminated.copy(), self._truncated.copy()
+
+    def shown(self) -> np.ndarray:
+        """The imitators' stacked (rotated) frames of the current step, uint8 [n, k, H, W]."""
+        return self._shown.copy()
+
+    def close(self) -> None:
+        for env in self._envs:
+            env.close()

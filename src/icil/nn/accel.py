@@ -101,7 +101,13 @@ def _clear_stale_lock(lock: Path) -> None:
 
 
 def _self_check() -> None:
-    """Our MLP against torch's on random members (forward and every gradient); raises if they differ."""
+    """Our MLP against torch's on random members (forward and every gradient); raises if they differ.
+    Runs with gradients on whatever mode the caller is in (a first use under ``inference_mode``)."""
+    with torch.inference_mode(False), torch.enable_grad():
+        _compare_with_torch()
+
+
+def _compare_with_torch() -> None:
     gen = torch.Generator().manual_seed(0)
     for act in ACTIVATIONS:
         sizes = [7, 64, 33, 3]
