@@ -7,9 +7,11 @@ import shutil
 from pathlib import Path
 
 from icil.params import Params
-from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, train_expert
+from stable_baselines3 import PPO
+
+from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, save_model, train_expert
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
-from icil.table3 import table3_row
+from icil.table3 import atari_table3_row, table3_row
 from icil.tracking import Tracker, flatten, stage_run
 
 
@@ -36,6 +38,8 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
         record = Path(agent.pretrained).with_name("training.json")  # how a pinned expert was trained
         training = {"pretrained": agent.pretrained,
                     **(json.loads(record.read_text())["training"] if record.exists() else {})}
+    elif params.env(env).atari is not None:
+        training = train_atari(gym_id, agent, params.experts.seed, tmp)
     else:
         result = train_expert(gym_id, agent.algo, agent.hyperparams, agent.max_timesteps, agent.target_return,
                               agent.eval_every, agent.eval_episodes, params.experts.seed, agent.n_envs,
@@ -48,9 +52,14 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
         tracker.log_metrics({"training_wall_seconds": result.wall_seconds})  # not in table3.json: outputs stay deterministic
     vecnorm = tmp / VECNORMALIZE_FILE
     expert = ExpertPolicy.load(tmp / MODEL_FILE, vecnorm if vecnorm.exists() else None)
-    row = table3_row(gym_id, lambda s, active: expert.act(s), params.experts.table3_episodes,
-                     params.experts.untrained_nets, params.train.network.hidden, params.train.network.activation,
-                     params.experts.seed)
+    episodes, task = agent.table3_episodes or params.experts.table3_episodes, params.env(env)
+    if task.atari is not None:
+        row = atari_table3_row(gym_id, task.atari, lambda s, active: expert.act(s), episodes,
+                               params.experts.untrained_nets, params.train.network,
+                               task.encoder, params.experts.seed)
+    else:
+        row = table3_row(gym_id, lambda s, active: expert.act(s), episodes, params.experts.untrained_nets,
+                         params.train.network.hidden, params.train.network.activation, params.experts.seed)
     table3 = {"env": env, "gym_id": gym_id, "algo": agent.algo, "training": training,
               "paper_random": agent.paper_random, "paper_expert": agent.paper_expert, **row}
     write_json(tmp / "table3.json", table3)
@@ -58,6 +67,19 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
                          for k, v in row[who].items()})
     print(f"{env}: expert {row['expert']['mean']:.2f} ± {row['expert']['std']:.2f}, "
           f"untrained net {row['untrained_network']['mean']:.2f}, uniform {row['uniform']['mean']:.2f}")
+
+
+def train_atari(gym_id: str, agent, seed: int, tmp: Path) -> dict:
+    """Train an Atari expert to ``max_timesteps`` with the zoo's PPO (:mod:`icil.atari_expert`) into
+    ``tmp``; the Table 3 measurement follows. Long budgets run better as ``python -m icil.atari_expert``
+    (resumable) and a pinned ``pretrained`` file."""
+    from icil.atari_expert import CHECKPOINT, AtariExpertRun, train
+
+    progress = train(AtariExpertRun(gym_id, tmp / "training", agent.max_timesteps, seed=seed))
+    save_model(PPO.load(str(tmp / "training" / CHECKPOINT), device="cpu"), tmp / MODEL_FILE)
+    shutil.rmtree(tmp / "training")
+    return {"timesteps": progress["history"][-1]["timesteps"], "algo": "ppo (RL Zoo atari)",
+            "train_return_last100": progress["history"][-1]["train_return_last100"]}
 
 
 if __name__ == "__main__":

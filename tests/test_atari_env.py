@@ -140,3 +140,34 @@ def test_table3_and_an_image_expert_on_stacked_frames(tmp_path) -> None:
                            NetworkConfig([64], "relu"), EncoderConfig(), 0)
     assert set(row) == {"expert", "untrained_network", "uniform"}
     assert all(r["episodes"] == 4 and r["mean"] >= 0 for r in row.values())
+
+
+def test_the_experts_stage_measures_an_atari_task_from_a_pinned_model(tmp_path) -> None:
+    """Table 3 of an Atari task through the stage script: the expert and the random rows, the paper's
+    strings, and the model copied in."""
+    pytest.importorskip("ale_py")
+    import json
+    import subprocess
+
+    from stable_baselines3 import PPO
+
+    from icil.atari_expert import make_env
+
+    venv = make_env("BeamRiderNoFrameskip-v4", 1, 0)
+    PPO("CnnPolicy", venv, n_steps=8, device="cpu").save(str(tmp_path / "pinned.zip"))
+    venv.close()
+    data = yaml.safe_load((REPO / "params.yaml").read_text())
+    data["envs"]["beamrider"] = {"gym_id": "BeamRiderNoFrameskip-v4", "encoder": {},
+                                 "atari": {"max_episode_steps": 25, "noop_max": 0}}
+    data["experts"]["agents"]["beamrider"] = {"algo": "ppo", "pretrained": str(tmp_path / "pinned.zip"),
+                                              "table3_episodes": 2, "paper_expert": "1623.80 ± 482.27"}
+    data["experts"]["untrained_nets"] = 2
+    data["tracking"] = {"enabled": False}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(data))
+    out = tmp_path / "experts"
+    proc = subprocess.run([sys.executable, str(REPO / "stages" / "experts.py"), "--env", "beamrider", "--out", str(out),
+                           "--params", str(tmp_path / "params.yaml")], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    table3 = json.loads((out / "table3.json").read_text())
+    assert {"expert", "untrained_network", "uniform"} <= set(table3) and table3["expert"]["episodes"] == 2
+    assert table3["paper_expert"] == "1623.80 ± 482.27" and (out / "model.zip").exists()

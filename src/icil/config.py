@@ -151,6 +151,7 @@ class ExpertAgentConfig:
     n_envs: int = bounded(1, ge=1)
     normalize_obs: bool = False
     hyperparams: dict[str, Any] = field(default_factory=dict)
+    table3_episodes: Optional[int] = bounded(None, ge=1, doc="this task's Table 3 episodes (default experts.table3_episodes)")
     paper_random: str = ""
     paper_expert: str = ""
 
