@@ -55,5 +55,5 @@ def run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None, timeout: i
     return proc.stdout + proc.stderr
 
 
-def dvc(*args: str, cwd: Path) -> str:
-    return run([str(Path(sys.executable).parent / "dvc"), *args], cwd)
+def dvc(*args: str, cwd: Path, timeout: int = 900) -> str:
+    return run([str(Path(sys.executable).parent / "dvc"), *args], cwd, timeout=timeout)

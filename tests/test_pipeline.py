@@ -22,7 +22,7 @@ def ran_stages(output: str) -> set[str]:
 @pytest.fixture(scope="module")
 def repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     root = make_repo(tmp_path_factory.mktemp("pipeline"))
-    return root, dvc("repro", cwd=root)
+    return root, dvc("repro", cwd=root, timeout=2400)  # about 15 min on a 2-core machine
 
 
 def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
@@ -125,7 +125,7 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     assert ran_stages(dvc("repro", cwd=root)) == set()
     params = root / "params.yaml"
     params.write_text(params.read_text().replace("test_episodes: 6", "test_episodes: 4"))
-    changed = ran_stages(dvc("repro", cwd=root))
+    changed = ran_stages(dvc("repro", cwd=root, timeout=1800))
     p = OmegaConf.load(params)
     studies = p.studies
     # evaluation stages and the report only: no MIMIC stage reads `evaluate`
