@@ -24,7 +24,7 @@ def main() -> None:
     verdicts = {m: setup_study.study_verdicts(t, setups, cfg.near_expert, boot) for m, t in tables.items()}
     out = Path(args.out)
     atomic_write_text(out / "cross_machine.md", setup_study.cross_machine_markdown(cells, verdicts, machines, boot))
-    same = sum(a.verdict == b.verdict for a, b in zip(*verdicts.values()))
+    same = setup_study.same_verdicts(verdicts[machines[0]], verdicts[machines[1]])
     summary = {"machines": list(machines), "cells": len(cells), "cells_overlapping": int(cells["overlap"].sum()),
                "max_abs_difference": float(cells["difference"].abs().max()),
                "verdicts": len(verdicts[machines[0]]), "verdicts_same": same}

@@ -92,3 +92,24 @@ def test_collection_on_the_emulator_records_each_environments_rotated_frames() -
             assert np.array_equal(env.shown()[0, -1], rotate_frame(expert_view[0, -1], angle, config.fill))
         finally:
             env.close()
+
+
+def test_members_gather_stacked_frames_on_the_fly() -> None:
+    """Frame demonstrations on the member axis: the table keeps one uint8 frame per step, and a
+    minibatch holds each sampled row's stack, as floats in [0, 1], with the right next observation."""
+    import torch
+
+    from icil.data.members import Member, MemberData, MinibatchSampler
+
+    eps = [episode(5, env, rank, start=40 * env + 10 * rank) for env in (0, 1) for rank in (0, 1)]
+    demos = build(eps, frame_stack=4, horizon=1, meta={})
+    members = [Member(1, 0, 11), Member(2, 0, 12)]
+    data = MemberData.from_demos(demos, members, pool_stride=2)
+    assert data.obs is None and data.frames.frames.dtype == torch.uint8 and data.obs_shape == (4, 6, 5)
+    batch = MinibatchSampler(data, members, per_env=3).sample()
+    assert batch.obs.shape == (2, 2, 3, 4, 6, 5) and batch.obs.dtype == torch.float32
+    newest = batch.obs[..., -1, 0, 0] * 255
+    assert torch.equal(batch.next_obs[..., -1, 0, 0] * 255, newest + 1)  # s_{t+1} follows s_t
+    # member 0 (n_traj 1) sees only the rank-0 episode of each environment: frames 0-5 and 40-45
+    assert bool(((newest[0, 0] >= 0) & (newest[0, 0] < 5)).all())
+    assert bool(((newest[0, 1] >= 40) & (newest[0, 1] < 45)).all())

@@ -79,10 +79,10 @@ def test_setup_study_runs_on_both_machines_and_compares_them(repo: tuple[Path, s
     lowered = pd.read_csv(root / "runs/setups/lower-torch/cartpole/released/eval/bc.csv").run_cpu_capability
     assert set(native) != set(lowered)
     claims = (root / "reports/claims.md").read_text()
-    assert all(s in claims for s in ("| grid |", "| released |", "| state_noise |"))
+    assert all(s in claims for s in ("| grid |", "| released |"))
     cross = (root / "reports/cross_machine.md").read_text()
     assert "`native` against `lower-torch`" in cross and "cells' intervals overlap" in cross
-    cells = 1 * 2 * 2 * 2 + 1 * 1 * 2 * 2  # (set-ups x methods) x splits x N_traj, compared then switches
+    cells = 1 * 2 * 2 * 2  # set-ups x methods x splits x N_traj
     assert OmegaConf.load(root / "reports/cross_machine.json").cells == cells
 
 
@@ -124,19 +124,14 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     root, _ = repo
     assert ran_stages(dvc("repro", cwd=root)) == set()
     params = root / "params.yaml"
-    params.write_text(params.read_text().replace("test_episodes: 6", "test_episodes: 4"))
-    changed = ran_stages(dvc("repro", cwd=root, timeout=1800))
     p = OmegaConf.load(params)
-    studies = p.studies
-    # evaluation stages and the report only: no MIMIC stage reads `evaluate`
-    assert changed == ({f"evaluate@{e}-{m}" for e in p.grid.envs for m in p.grid.methods}
-                       | {f"ablation_evaluate@{m}" for m in studies.ablation_methods}
-                       | {f"noise_evaluate@{n}-{m}" for n in studies.noise_sizes for m in studies.noise_methods}
-                       | study_stages(studies.setup, "evaluate") | {"report", "cross_machine"})
-    table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
-    assert set(table[table.split == "test"].n_episodes) == {4}
+    p.methods.bc_irm.irm.penalty_weight = 20.0  # one method's key: only its slices and the report re-run
+    OmegaConf.save(p, params)
+    changed = ran_stages(dvc("repro", cwd=root, timeout=1800))
+    assert changed == ({f"{stage}@{e}-bc_irm" for stage in ("train", "evaluate") for e in p.grid.envs}
+                       | {"report"})
     diff = dvc("metrics", "diff", cwd=root)  # against the commit of the fresh-clone test
-    assert "metrics/cartpole/bc.json" in diff and "test_return" in diff
+    assert "bc_irm.json" in diff and "metrics/cartpole/bc.json" not in diff
     # a runtime-only setting changes no result, so nothing re-runs
     params.write_text(params.read_text().replace("workers: 1", "workers: 2"))
     assert ran_stages(dvc("repro", cwd=root)) == set()

@@ -168,11 +168,6 @@ def grid_verdicts(grid: pd.DataFrame, ablation: pd.DataFrame, noise: pd.DataFram
     return out
 
 
-def verdicts_table(verdicts: list[Verdict]) -> pd.DataFrame:
-    """One row per verdict: claim, env, setup, verdict, evidence."""
-    return pd.DataFrame([vars(v) for v in verdicts], columns=["claim", "env", "setup", "verdict", "evidence"])
-
-
 def verdicts_markdown(verdicts: list[Verdict], env_label=str) -> str:
     """One section per claim: a table of task, set-up, verdict and evidence."""
     lines = []

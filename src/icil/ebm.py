@@ -178,6 +178,9 @@ ENERGY_VERSION = 2
 
 def pooled_observations(data: MemberData) -> tuple[torch.Tensor, torch.Tensor]:
     """Each member's observations of every training environment, pooled: ([M, Nmax, D], counts [M])."""
+    if data.obs is None:
+        raise NotImplementedError("energy models of frame observations are not built yet (the PCD sampler is "
+                                  "for vector observations)")
     m = data.n_members
     rows = [torch.cat([data.obs[data.rows(i, e)] for e in range(data.n_envs)]) for i in range(m)]
     counts = torch.tensor([len(r) for r in rows])

@@ -144,12 +144,17 @@ def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[c
                 for r in apart.itertuples()]
         lines += ["Cells whose intervals do not overlap:", "",
                   *figures.markdown_table(["Task", "Set-up", "Method", "Environment", "N_traj", a, b], body), ""]
-    va = {(v.claim, v.env, v.setup): v for v in verdicts[a]}
-    vb = {(v.claim, v.env, v.setup): v for v in verdicts[b]}
+    va, vb = ({(v.claim, v.env, v.setup): v for v in verdicts[m]} for m in machines)
     keys = [k for k in va if k in vb]
-    same = sum(va[k].verdict == vb[k].verdict for k in keys)
+    same = same_verdicts(verdicts[a], verdicts[b])
     body = [[claims.CLAIMS[c], figures.env_label(e), s, va[(c, e, s)].verdict, vb[(c, e, s)].verdict,
              "yes" if va[(c, e, s)].verdict == vb[(c, e, s)].verdict else "**no**"] for c, e, s in keys]
     lines += ["## The claims' verdicts on both", "", f"**{same} of {len(keys)} verdicts are the same.**", "",
               *figures.markdown_table(["Claim", "Task", "Set-up", a, b, "Same"], body), ""]
     return "\n".join(lines)
+
+
+def same_verdicts(a: list[claims.Verdict], b: list[claims.Verdict]) -> int:
+    """How many (claim, task, set-up) verdicts both lists reach alike."""
+    other = {(v.claim, v.env, v.setup): v.verdict for v in b}
+    return sum(other.get((v.claim, v.env, v.setup)) == v.verdict for v in a)

@@ -30,12 +30,12 @@ studies:
   ablation_methods: [icil_no_inv]
   noise_n_traj: 1
   noise_sizes: [3, 6]
-  setup:                    # both machines, one compared set-up and one switch, on CartPole
+  setup:                    # both machines, one set-up, on CartPole (the switch stages are the same scripts)
     envs: [cartpole]
     compared: [released]
     compared_methods: [bc, icil]
-    switches: [state_noise]
-    switch_methods: [bc]
+    switches: []
+    switch_methods: []
 mimic:                      # a synthetic cohort of ~70 stays in the demo's file style
   methods: [bc, icil]
   repetitions: 2

@@ -78,12 +78,18 @@ class Demonstrations:
 
     def select(self, env: int, ranks: range) -> np.ndarray:
         """Transition indices (int64 [n]) of environment ``env``'s episodes whose rank is in ``ranks``."""
-        wanted = np.flatnonzero((self.episode_env == env) & np.isin(self.episode_rank, np.asarray(ranks)))
-        if len(wanted) != len(ranks):
-            raise DemoFormatError(
-                f"environment {env} has {int((self.episode_env == env).sum())} episodes; "
-                f"ranks {ranks.start}..{ranks.stop - 1} were asked for")
-        return np.flatnonzero(np.isin(self.episode_ids, wanted))
+        return select_transitions(self.episode_env, self.episode_rank, self.episode_ids, env, ranks)
+
+
+def select_transitions(episode_env: np.ndarray, episode_rank: np.ndarray, episode_ids: np.ndarray, env: int,
+                       ranks: range) -> np.ndarray:
+    """Transition indices (int64 [n]) of environment ``env``'s episodes whose rank is in ``ranks``."""
+    wanted = np.flatnonzero((episode_env == env) & np.isin(episode_rank, np.asarray(ranks)))
+    if len(wanted) != len(ranks):
+        raise DemoFormatError(
+            f"environment {env} has {int((episode_env == env).sum())} episodes; "
+            f"ranks {ranks.start}..{ranks.stop - 1} were asked for")
+    return np.flatnonzero(np.isin(episode_ids, wanted))
 
 
 def save(demos: Demonstrations, path: Path) -> None:

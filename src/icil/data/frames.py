@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from icil.config import AtariConfig, ConfigError
-from icil.data.demos import DemoFormatError
+from icil.data.demos import DemoFormatError, select_transitions
 
 FRAME_FORMAT_VERSION = 2
 ARRAYS: dict[str, tuple[int, str]] = {
@@ -99,6 +99,10 @@ class FrameDemonstrations:
     def next_observations(self, rows: np.ndarray) -> np.ndarray:
         """Transitions int64 [B] -> the stacked observations ``next_state_horizon`` steps later."""
         return self.stack(self.next_frame_index[rows])
+
+    def select(self, env: int, ranks: range) -> np.ndarray:
+        """Transition indices (int64 [n]) of environment ``env``'s episodes whose rank is in ``ranks``."""
+        return select_transitions(self.episode_env, self.episode_rank, self.episode_ids, env, ranks)
 
     def _episode_of_frame(self, index: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.episode_first_frame, index, side="right") - 1

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from icil.data import demos as demo_io
+from icil.data.frames import FrameDemonstrations
 from icil.methods.base import Batch
 from icil.seeding import derive_seed
 
@@ -28,24 +29,50 @@ class Member:
 
 
 @dataclass(frozen=True)
+class FrameRows:
+    """The table rows of a frame task, stacked when gathered: frames uint8 [F, H, W] stored once;
+    current, following, first: int64 [R], each row's observation frame, the frame of its next
+    observation and its episode's first frame (a stack repeats it rather than reach before it)."""
+
+    frames: torch.Tensor
+    current: torch.Tensor
+    following: torch.Tensor
+    first: torch.Tensor
+    stack: int
+
+    def gather(self, index: torch.Tensor, following: bool = False) -> torch.Tensor:
+        """Rows int64 [n] -> float32 [n, k, H, W] in [0, 1]."""
+        newest = (self.following if following else self.current).index_select(0, index)
+        back = torch.arange(self.stack - 1, -1, -1, device=newest.device)
+        frames = torch.maximum(newest[:, None] - back[None, :], self.first.index_select(0, index)[:, None])
+        return self.frames[frames].float() / 255.0
+
+    def to(self, device: torch.device) -> "FrameRows":
+        return FrameRows(*(t.to(device) for t in (self.frames, self.current, self.following, self.first)), self.stack)
+
+
+@dataclass(frozen=True)
 class MemberData:
     """The members' demonstrations as one table of distinct transitions.
 
-    obs, next_obs: float32 [R, *obs_shape]; actions: int64 [R]; start, counts: int64 [M, E]: member m's
-    environment e holds the ``counts[m, e]`` table rows from ``start[m, e]`` on. Members whose
-    transitions are a prefix of another member's (one repetition's smaller N_traj, or all members
-    when the pool stride is 0) point into the same rows, so the table, which every minibatch gathers
-    from at random, stays as small as the distinct data.
+    Vector tasks: obs, next_obs float32 [R, *obs_shape]; frame tasks: ``frames`` (:class:`FrameRows`,
+    the frames stored once and stacked when gathered) and obs, next_obs None. actions: int64 [R];
+    start, counts: int64 [M, E]: member m's environment e holds the ``counts[m, e]`` table rows from
+    ``start[m, e]`` on. Members whose transitions are a prefix of another member's (one repetition's
+    smaller N_traj, or all members when the pool stride is 0) point into the same rows, so the table,
+    which every minibatch gathers from at random, stays as small as the distinct data.
     """
 
-    obs: torch.Tensor
-    next_obs: torch.Tensor
+    obs: torch.Tensor | None
+    next_obs: torch.Tensor | None
     actions: torch.Tensor
     start: torch.Tensor
     counts: torch.Tensor
+    frames: FrameRows | None = None
 
     @classmethod
-    def from_demos(cls, demos: demo_io.Demonstrations, members: list[Member], pool_stride: int) -> "MemberData":
+    def from_demos(cls, demos: "demo_io.Demonstrations | FrameDemonstrations", members: list[Member],
+                   pool_stride: int) -> "MemberData":
         """Repetition r with n_traj n takes ranks [r*stride, r*stride + n) of every training environment."""
         n_envs = demos.n_envs
         picks = {(i, e): demos.select(e, range(m.repetition * pool_stride, m.repetition * pool_stride + m.n_traj))
@@ -63,8 +90,14 @@ class MemberData:
             start[key] = first
             counts[key] = len(idx)
         rows = np.concatenate([idx for _, idx in blocks]) if blocks else np.zeros(0, np.int64)
+        actions, start_t, counts_t = (torch.from_numpy(a) for a in (demos.actions[rows], start, counts))
+        if isinstance(demos, FrameDemonstrations):
+            table = FrameRows(torch.from_numpy(demos.frames), torch.from_numpy(demos.frame_index[rows]),
+                              torch.from_numpy(demos.next_frame_index[rows]),
+                              torch.from_numpy(demos.episode_first_frame[demos.episode_ids[rows]]), demos.frame_stack)
+            return cls(None, None, actions, start_t, counts_t, table)
         return cls(torch.from_numpy(demos.observations[rows]), torch.from_numpy(demos.next_observations[rows]),
-                   torch.from_numpy(demos.actions[rows]), torch.from_numpy(start), torch.from_numpy(counts))
+                   actions, start_t, counts_t)
 
     @property
     def n_members(self) -> int:
@@ -74,8 +107,26 @@ class MemberData:
     def n_envs(self) -> int:
         return self.start.shape[1]
 
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        if self.frames is not None:
+            return (self.frames.stack, *self.frames.frames.shape[1:])
+        return tuple(self.obs.shape[1:])
+
+    @property
+    def device(self) -> torch.device:
+        return self.actions.device
+
+    def gather(self, index: torch.Tensor, following: bool = False) -> torch.Tensor:
+        """Table rows int64 [n] -> their observations (``following``: next observations), float32 [n, *obs_shape]."""
+        if self.frames is not None:
+            return self.frames.gather(index, following)
+        return (self.next_obs if following else self.obs).index_select(0, index)
+
     def to(self, device: torch.device) -> "MemberData":
         """The table on ``device`` (start and counts stay on the CPU: the sampler draws there)."""
+        if self.frames is not None:
+            return MemberData(None, None, self.actions.to(device), self.start, self.counts, self.frames.to(device))
         return MemberData(self.obs.to(device), self.next_obs.to(device), self.actions.to(device), self.start, self.counts)
 
     def rows(self, member: int, env: int) -> slice:
@@ -99,7 +150,7 @@ class MinibatchSampler:
         self.with_next = with_next
         self.generators = [torch.Generator().manual_seed(derive_seed(m.seed, "minibatch")) for m in members]
         self.offsets = data.start.reshape(1, data.n_members, data.n_envs, 1)
-        row_bytes = data.obs[0].numel() * data.obs.element_size() * (2 if with_next else 1) + 8
+        row_bytes = 4 * int(np.prod(data.obs_shape)) * (2 if with_next else 1) + 8
         self.ahead = max(1, min(INDEX_CHUNK, GATHER_BYTES // (row_bytes * data.start.numel() * per_env)))
         self._chunk: torch.Tensor | None = None
         self._pos = INDEX_CHUNK
@@ -118,11 +169,11 @@ class MinibatchSampler:
         """The minibatches of iterations [pos, pos + ahead) of the index chunk."""
         chunk = self._chunk[self._pos:self._pos + self.ahead]  # [n, M, E, b]
         data = self.data
-        index = chunk.reshape(-1).to(data.obs.device)
-        shape = data.obs.shape[1:]
-        self._gathered = (data.obs.index_select(0, index).reshape(*chunk.shape, *shape),
+        index = chunk.reshape(-1).to(data.device)
+        shape = data.obs_shape
+        self._gathered = (data.gather(index).reshape(*chunk.shape, *shape),
                           data.actions.index_select(0, index).reshape(chunk.shape),
-                          data.next_obs.index_select(0, index).reshape(*chunk.shape, *shape) if self.with_next else None)
+                          data.gather(index, following=True).reshape(*chunk.shape, *shape) if self.with_next else None)
         self._gathered_from, self._gathered_to = self._pos, self._pos + len(chunk)
 
     def diagnostic_batch(self, per_env: int = 256) -> Batch:
@@ -130,11 +181,11 @@ class MinibatchSampler:
         smallest member has fewer), a fixed batch for after-training diagnostics."""
         data = self.data
         n = int(min(per_env, int(data.counts.min())))
-        index = (data.start.unsqueeze(-1) + torch.arange(n)).reshape(-1).to(data.obs.device)  # [M*E*n]
+        index = (data.start.unsqueeze(-1) + torch.arange(n)).reshape(-1).to(data.device)  # [M*E*n]
         shape = (*data.start.shape, n)
-        return Batch(data.obs.index_select(0, index).reshape(*shape, *data.obs.shape[1:]),
+        return Batch(data.gather(index).reshape(*shape, *data.obs_shape),
                      data.actions.index_select(0, index).reshape(shape),
-                     data.next_obs.index_select(0, index).reshape(*shape, *data.obs.shape[1:]))
+                     data.gather(index, following=True).reshape(*shape, *data.obs_shape))
 
     def sample(self) -> Batch:
         if self._pos == INDEX_CHUNK:
