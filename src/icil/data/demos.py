@@ -94,21 +94,37 @@ def select_transitions(episode_env: np.ndarray, episode_rank: np.ndarray, episod
 
 def save(demos: Demonstrations, path: Path) -> None:
     """Write ``demos`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    write_archive(path, {**demos.meta, "format_version": FORMAT_VERSION}, {k: getattr(demos, k) for k in ARRAYS})
+
+
+def load(path: Path) -> Demonstrations:
+    """Read and check a demonstration file; any problem raises :class:`DemoFormatError` naming it."""
+    contents, meta = read_archive(path)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DemoFormatError(f"demonstration file {path} has format version {meta.get('format_version')}, "
+                              f"expected {FORMAT_VERSION}; re-run the demos stage")
+    check_arrays(path, contents, ARRAYS, (PER_TRANSITION, PER_EPISODE))
+    if contents["episode_ids"].size and contents["episode_ids"].max() >= len(contents["episode_env"]):
+        raise DemoFormatError(f"demonstration file {path}: episode_ids point past the episode table")
+    return Demonstrations(meta=meta, **contents)
+
+
+def write_archive(path: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """``arrays`` and the JSON ``meta`` as one ``.npz`` at ``path``, atomically (temp file, then rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {**demos.meta, "format_version": FORMAT_VERSION}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, meta=np.array(json.dumps(meta)),
-                     **{k: getattr(demos, k) for k in ARRAYS})
+            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def load(path: Path) -> Demonstrations:
-    """Read and check a demonstration file; any problem raises :class:`DemoFormatError` naming it."""
+def read_archive(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays and the meta of a demonstration ``.npz``; a missing or unreadable file raises
+    DemoFormatError naming it (a missing meta reads as {})."""
     if not path.exists():
         raise DemoFormatError(f"demonstration file not found: {path}")
     try:
@@ -116,25 +132,26 @@ def load(path: Path) -> Demonstrations:
             contents = {k: archive[k] for k in archive.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise DemoFormatError(f"cannot read demonstration file {path}: {err}") from None
-    missing = sorted((set(ARRAYS) | {"meta"}) - set(contents))
+    meta = json.loads(str(contents.pop("meta"))) if "meta" in contents else {}
+    return contents, meta
+
+
+def check_arrays(path: Path, contents: dict[str, np.ndarray], arrays: dict[str, tuple[int, str]],
+                 groups: tuple[tuple[str, ...], ...]) -> None:
+    """Every array of ``arrays`` is present with its dimensions and dtype kind, and the arrays of each
+    group agree in length; else DemoFormatError naming ``path``."""
+    missing = sorted(set(arrays) - set(contents))
     if missing:
         raise DemoFormatError(f"demonstration file {path} lacks arrays {missing}")
-    meta = json.loads(str(contents.pop("meta")))
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DemoFormatError(f"demonstration file {path} has format version {meta.get('format_version')}, "
-                              f"expected {FORMAT_VERSION}; re-run the demos stage")
-    for name, (ndim, kind) in ARRAYS.items():
+    for name, (ndim, kind) in arrays.items():
         arr = contents[name]
         if arr.ndim != ndim or arr.dtype.kind != kind:
             raise DemoFormatError(f"demonstration file {path}: array {name!r} has shape {arr.shape} "
                                   f"and dtype {arr.dtype}, expected {ndim}-d of kind {kind!r}")
-    for group in (PER_TRANSITION, PER_EPISODE):
+    for group in groups:
         sizes = {name: len(contents[name]) for name in group}
         if len(set(sizes.values())) != 1:
             raise DemoFormatError(f"demonstration file {path}: arrays disagree in length: {sizes}")
-    if contents["episode_ids"].size and contents["episode_ids"].max() >= len(contents["episode_env"]):
-        raise DemoFormatError(f"demonstration file {path}: episode_ids point past the episode table")
-    return Demonstrations(meta=meta, **contents)
 
 
 def transitions(obs: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:

@@ -30,10 +30,6 @@ repeats that frame (as a fresh frame stack does at reset).
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from icil.config import AtariConfig, ConfigError
-from icil.data.demos import DemoFormatError, select_transitions
+from icil.data.demos import DemoFormatError, check_arrays, read_archive, select_transitions, write_archive
 
 FRAME_FORMAT_VERSION = 2
 ARRAYS: dict[str, tuple[int, str]] = {
@@ -167,44 +163,18 @@ def check_memory(episodes: int, max_steps: int, screen: int, bound_gb: float, ke
 
 def save(demos: FrameDemonstrations, path: Path) -> None:
     """Write ``demos`` to ``path`` atomically (temp file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {**demos.meta, "format_version": FRAME_FORMAT_VERSION, "kind": "frames"}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, meta=np.array(json.dumps(meta)), **{k: getattr(demos, k) for k in ARRAYS})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_archive(path, {**demos.meta, "format_version": FRAME_FORMAT_VERSION, "kind": "frames"},
+                  {k: getattr(demos, k) for k in ARRAYS})
 
 
 def load(path: Path) -> FrameDemonstrations:
     """Read and check a frame demonstration file; any problem raises DemoFormatError naming it."""
-    if not path.exists():
-        raise DemoFormatError(f"demonstration file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            contents = {k: archive[k] for k in archive.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise DemoFormatError(f"cannot read demonstration file {path}: {err}") from None
-    meta = json.loads(str(contents.pop("meta"))) if "meta" in contents else {}
+    contents, meta = read_archive(path)
     if meta.get("format_version") != FRAME_FORMAT_VERSION or meta.get("kind") != "frames":
         raise DemoFormatError(f"demonstration file {path} is not a frame demonstration file of version "
                               f"{FRAME_FORMAT_VERSION} (meta: version {meta.get('format_version')}, "
                               f"kind {meta.get('kind')}); re-run the demos stage")
-    missing = sorted(set(ARRAYS) - set(contents))
-    if missing:
-        raise DemoFormatError(f"demonstration file {path} lacks arrays {missing}")
-    for name, (ndim, kind) in ARRAYS.items():
-        arr = contents[name]
-        if arr.ndim != ndim or arr.dtype.kind != kind:
-            raise DemoFormatError(f"demonstration file {path}: array {name!r} has shape {arr.shape} "
-                                  f"and dtype {arr.dtype}, expected {ndim}-d of kind {kind!r}")
-    for group in (PER_TRANSITION, PER_EPISODE):
-        sizes = {name: len(contents[name]) for name in group}
-        if len(set(sizes.values())) != 1:
-            raise DemoFormatError(f"demonstration file {path}: arrays disagree in length: {sizes}")
+    check_arrays(path, contents, ARRAYS, (PER_TRANSITION, PER_EPISODE))
     n_frames = len(contents["frames"])
     for name in ("frame_index", "next_frame_index", "episode_first_frame"):
         if contents[name].size and (contents[name].min() < 0 or contents[name].max() >= n_frames):
