@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from icil.config import EBMConfig, TrainConfig
+from icil.data.demos import Demonstrations
 from icil.ebm import EnergyModel, save_energy
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
@@ -44,6 +45,7 @@ from icil.training import Member, TrainJob, train_members, train_parallel
 torch.set_num_threads(1)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from helpers import scripted_cartpole_demos  # tests/ is not a package
+from released_icil import RELEASED_XEON_MEMBER_ITERATIONS_PER_S, member_iterations_per_s as released_rate
 
 ENV = "cartpole"
 ROOT_SEED = 0
@@ -56,8 +58,6 @@ DEFAULT_SAMPLE = 10
 DEFAULT_ROUNDS = 3
 """The machine's speed drifts by several percent within minutes: each round times both sides back to
 back, and the median of the rounds' ratios is reported."""
-RELEASED_ICIL_MEMBER_ITERATIONS_PER_S = 159.0
-"""The released implementation: 6.3 s per 1000 iterations of one member (2-core CPU, 1 thread)."""
 
 
 def _timed(job: TrainJob) -> tuple[float, np.ndarray]:
@@ -205,8 +205,11 @@ def _icil_flops_per_member_iteration(job: TrainJob) -> float:
 
 
 def _bench_icil(demos_path: Path, energy_path: Path, task: TaskSpec, members: list[Member], iterations: int,
-                workers: int) -> None:
-    """ICIL on the whole machine: all members batched, split over ``workers`` processes."""
+                workers: int, demos: Demonstrations) -> None:
+    """ICIL on the whole machine: all members batched, split over ``workers`` processes, against the
+    released code's update (its stand-in, :mod:`released_icil`: one member, one process) in this run."""
+    released = released_rate(demos.observations, demos.actions, demos.next_observations, demos.env_ids,
+                             task.n_actions, iterations)
     job = _job("icil", demos_path, energy_path, task, members, iterations)
     one = dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=1))
     setup = _seconds(lambda: train_parallel(one, workers))
@@ -220,8 +223,11 @@ def _bench_icil(demos_path: Path, energy_path: Path, task: TaskSpec, members: li
     print(f"[icil] {flops / 1e6:.2f} MFLOP per member-iteration (matmuls, forward + backward); "
           f"GEMM peak {peak / 1e9:.1f} GFLOP/s ({workers} cores x one 2048^3 sgemm each)")
     print(_adam_traffic(job, -(-len(members) // workers)) + " (one process)")
+    print(f"[icil] released code's update (benchmarks/released_icil.py, one member, one process): "
+          f"{released:.0f} member-iterations/s here; its original measured {RELEASED_XEON_MEMBER_ITERATIONS_PER_S:.0f} "
+          f"on an Intel Xeon vCPU (ratio to that: {rate / RELEASED_XEON_MEMBER_ITERATIONS_PER_S:.2f})")
     print(f"icil_member_iterations_per_s: {rate:.0f}")
-    print(f"icil_speedup_vs_released: {rate / RELEASED_ICIL_MEMBER_ITERATIONS_PER_S:.2f}")
+    print(f"icil_speedup_vs_released: {rate / released:.2f}")
     print(f"icil_fraction_of_gemm_peak: {flops * rate / peak:.3f}")
 
 
@@ -280,7 +286,7 @@ def main() -> None:
         energy = EnergyModel(demos.obs_dim, EBMConfig(), [m.seed for m in members])  # on the CPU; jobs move it
         save_energy(energy_path, ENV, members, EBMConfig(), demos.obs_dim, energy.state_dict())
         if "icil" in args.methods:
-            _bench_icil(demos_path, energy_path, task, members, args.icil_iterations, args.workers)
+            _bench_icil(demos_path, energy_path, task, members, args.icil_iterations, args.workers, demos)
         speedups = {m: _bench(m, demos_path, energy_path, task, members, args.iterations, args.sequential_sample,
                               args.rounds)
                     for m in args.methods}

@@ -41,3 +41,36 @@ def test_bad_rounds_is_refused() -> None:
     result = subprocess.run([sys.executable, str(BENCHMARKS / "train_throughput.py"), "--methods", "bc", "--rounds", "0"],
                             check=False, capture_output=True, text=True, timeout=120)
     assert result.returncode != 0 and "--rounds must be >= 1" in result.stderr
+
+
+def test_icil_ratio_is_against_the_released_update_timed_in_the_same_run() -> None:
+    result = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "train_throughput.py"), "--methods", "icil", "--iterations", "2",
+         "--sequential-sample", "1", "--rounds", "1", "--icil-iterations", "20", "--workers", "1"],
+        capture_output=True, text=True, timeout=600, check=True)
+    ours = float(re.search(r"^icil_member_iterations_per_s: ([0-9.]+)$", result.stdout, re.M).group(1))
+    released = float(re.search(r"one member, one process\): ([0-9.]+) member-iterations/s here", result.stdout).group(1))
+    ratio = float(re.search(r"^icil_speedup_vs_released: ([0-9.]+)$", result.stdout, re.M).group(1))
+    assert released > 0 and ratio == pytest.approx(ours / released, rel=0.02)
+
+
+def test_the_released_update_stand_in_learns_the_demonstrations(tmp_path: Path) -> None:
+    """The stand-in is timed, not used for results; it must still do the released step's work."""
+    import torch
+    from helpers import scripted_cartpole_demos
+    from released_icil import ReleasedStyleICIL
+
+    demos = scripted_cartpole_demos(tmp_path / "demos.npz", 4, 60)
+    obs, nxt = torch.as_tensor(demos.observations).float(), torch.as_tensor(demos.next_observations).float()
+    actions, envs = torch.as_tensor(demos.actions).long(), torch.as_tensor(demos.env_ids).long()
+    model = ReleasedStyleICIL(obs.shape[1], 2, 2, seed=0)
+
+    def agreement() -> float:
+        with torch.no_grad():
+            return float((model.policy(model.phi(obs)).argmax(-1) == actions).float().mean())
+
+    before = agreement()
+    for _ in range(300):
+        rows = torch.randint(len(obs), (64,))
+        model.update(obs[rows], actions[rows], nxt[rows], envs[rows])
+    assert agreement() > max(before, 0.8)

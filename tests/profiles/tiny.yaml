@@ -1,7 +1,8 @@
 # Overrides merged onto params.yaml for the end-to-end tests: every stage, tiny budgets.
 grid:
   envs: [acrobot, cartpole]
-  methods: [bc, bc_irm, rcal, rcal_irm, edm, edm_irm, valuedice, valuedice_irm, icil]
+  methods: [bc, bc_irm, valuedice, icil]   # one of each stage path (RCAL is BC's; EDM runs in the noise study);
+                                          # every method trains in tests/test_methods_contract.py
   n_traj: [1, 2]
   repetitions: 2
 experts:
