@@ -6,7 +6,9 @@ stages:
   experts:
     matrix:
       env: ${grid.envs}
-    cmd: python stages/experts.py --env ${item.env} --out data/experts/${item.env}
+    cmd: >-
+      python stages/experts.py --env ${item.env} --out data/experts/${item.env}
+      --table3 results/table3/${item.env}.json
     deps:
       - experts/${item.env}
       - stages/experts.py
@@ -23,6 +25,8 @@ stages:
       - train.network
     outs:
       - data/experts/${item.env}
+      - results/table3/${item.env}.json:
+          cache: false
 
   demos:
     matrix:
@@ -47,7 +51,9 @@ stages:
   ebm:
     matrix:
       env: ${grid.envs}
-    cmd: python stages/ebm.py --env ${item.env} --demos data/demos/${item.env}.npz --out runs/ebm/${item.env}
+    cmd: >-
+      python stages/ebm.py --env ${item.env} --demos data/demos/${item.env}.npz --out runs/ebm/${item.env}
+      --diagnostics results/ebm/${item.env}.json
     deps:
       - stages/ebm.py
       - src/icil/ebm.py
@@ -63,6 +69,8 @@ stages:
       - grid.seed
     outs:
       - runs/ebm/${item.env}
+      - results/ebm/${item.env}.json:
+          cache: false
 
   train:
     matrix:
@@ -71,8 +79,10 @@ stages:
     cmd: >-
       python stages/train.py --env ${item.env} --method ${item.method} --demos data/demos/${item.env}.npz
       --ebm runs/ebm/${item.env} --out runs/train/${item.env}/${item.method}
+      --summary results/train/${item.env}/${item.method}.csv --curves results/curves/${item.env}/${item.method}.csv
     deps:
       - stages/train.py
+      - src/icil/results.py
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
@@ -92,6 +102,10 @@ stages:
       - envs.${item.env}
     outs:
       - runs/train/${item.env}/${item.method}
+      - results/train/${item.env}/${item.method}.csv:
+          cache: false
+      - results/curves/${item.env}/${item.method}.csv:
+          cache: false
 
   evaluate:
     matrix:
@@ -99,7 +113,8 @@ stages:
       method: ${grid.methods}
     cmd: >-
       python stages/evaluate.py --env ${item.env} --method ${item.method} --model runs/train/${item.env}/${item.method}
-      --experts data/experts/${item.env} --out runs/eval/${item.env}/${item.method}.csv
+      --experts data/experts/${item.env} --table3 results/table3/${item.env}.json
+      --out results/eval/${item.env}/${item.method}.csv
       --metrics metrics/${item.env}/${item.method}.json
     deps:
       - stages/evaluate.py
@@ -113,6 +128,7 @@ stages:
       - src/icil/seeding.py
       - runs/train/${item.env}/${item.method}
       - data/experts/${item.env}
+      - results/table3/${item.env}.json
     params:
       - envs.${item.env}
       - spurious
@@ -121,7 +137,8 @@ stages:
       - experts.random_baseline
       - methods.${item.method}
     outs:
-      - runs/eval/${item.env}/${item.method}.csv
+      - results/eval/${item.env}/${item.method}.csv:
+          cache: false
     metrics:
       - metrics/${item.env}/${item.method}.json:
           cache: false
@@ -134,8 +151,10 @@ stages:
       python stages/train.py --env ${studies.ablation_env} --method ${item.method}
       --demos data/demos/${studies.ablation_env}.npz --ebm runs/ebm/${studies.ablation_env}
       --out runs/train/${studies.ablation_env}/${item.method}
+      --summary results/train/${studies.ablation_env}/${item.method}.csv --curves results/curves/${studies.ablation_env}/${item.method}.csv
     deps:
       - stages/train.py
+      - src/icil/results.py
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
@@ -155,6 +174,10 @@ stages:
       - envs.${studies.ablation_env}
     outs:
       - runs/train/${studies.ablation_env}/${item.method}
+      - results/train/${studies.ablation_env}/${item.method}.csv:
+          cache: false
+      - results/curves/${studies.ablation_env}/${item.method}.csv:
+          cache: false
 
   ablation_evaluate:
     matrix:
@@ -162,7 +185,7 @@ stages:
     cmd: >-
       python stages/evaluate.py --env ${studies.ablation_env} --method ${item.method}
       --model runs/train/${studies.ablation_env}/${item.method} --experts data/experts/${studies.ablation_env}
-      --out runs/eval/${studies.ablation_env}/${item.method}.csv
+      --table3 results/table3/${studies.ablation_env}.json --out results/eval/${studies.ablation_env}/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
@@ -175,6 +198,7 @@ stages:
       - src/icil/seeding.py
       - runs/train/${studies.ablation_env}/${item.method}
       - data/experts/${studies.ablation_env}
+      - results/table3/${studies.ablation_env}.json
     params:
       - envs.${studies.ablation_env}
       - spurious
@@ -183,7 +207,8 @@ stages:
       - experts.random_baseline
       - methods.${item.method}
     outs:
-      - runs/eval/${studies.ablation_env}/${item.method}.csv
+      - results/eval/${studies.ablation_env}/${item.method}.csv:
+          cache: false
 
   # Figure 7: the number of noise variables, at one N_traj, on one task.
   noise_demos:
@@ -214,6 +239,7 @@ stages:
     cmd: >-
       python stages/ebm.py --env ${studies.noise_env} --demos runs/noise/${item.n_noise}/demos.npz
       --set 'grid.n_traj=[${studies.noise_n_traj}]' --out runs/noise/${item.n_noise}/ebm
+      --diagnostics results/noise/${item.n_noise}/ebm.json
     deps:
       - stages/ebm.py
       - src/icil/ebm.py
@@ -229,6 +255,8 @@ stages:
       - grid.seed
     outs:
       - runs/noise/${item.n_noise}/ebm
+      - results/noise/${item.n_noise}/ebm.json:
+          cache: false
 
   noise_train:
     matrix:
@@ -238,8 +266,10 @@ stages:
       python stages/train.py --env ${studies.noise_env} --method ${item.method}
       --demos runs/noise/${item.n_noise}/demos.npz --ebm runs/noise/${item.n_noise}/ebm
       --set 'grid.n_traj=[${studies.noise_n_traj}]' --out runs/noise/${item.n_noise}/train/${item.method}
+      --summary results/noise/${item.n_noise}/train/${item.method}.csv --curves results/noise/${item.n_noise}/curves/${item.method}.csv
     deps:
       - stages/train.py
+      - src/icil/results.py
       - src/icil/training.py
       - src/icil/methods
       - src/icil/nn
@@ -259,6 +289,10 @@ stages:
       - envs.${studies.noise_env}
     outs:
       - runs/noise/${item.n_noise}/train/${item.method}
+      - results/noise/${item.n_noise}/train/${item.method}.csv:
+          cache: false
+      - results/noise/${item.n_noise}/curves/${item.method}.csv:
+          cache: false
 
   noise_evaluate:
     matrix:
@@ -267,7 +301,8 @@ stages:
     cmd: >-
       python stages/evaluate.py --env ${studies.noise_env} --method ${item.method}
       --model runs/noise/${item.n_noise}/train/${item.method} --experts data/experts/${studies.noise_env}
-      --set spurious.n_noise=${item.n_noise} --out runs/noise/${item.n_noise}/eval/${item.method}.csv
+      --table3 results/table3/${studies.noise_env}.json --set spurious.n_noise=${item.n_noise}
+      --out results/noise/${item.n_noise}/eval/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
@@ -280,6 +315,7 @@ stages:
       - src/icil/seeding.py
       - runs/noise/${item.n_noise}/train/${item.method}
       - data/experts/${studies.noise_env}
+      - results/table3/${studies.noise_env}.json
     params:
       - envs.${studies.noise_env}
       - spurious
@@ -288,7 +324,8 @@ stages:
       - experts.random_baseline
       - methods.${item.method}
     outs:
-      - runs/noise/${item.n_noise}/eval/${item.method}.csv
+      - results/noise/${item.n_noise}/eval/${item.method}.csv:
+          cache: false
 
   # The set-up study (reproducibility): the compared set-ups, every method of studies.setup.compared_methods,
   # on each machine of studies.setup.machines (python -m icil.machine: a CPU capability and operator choice).
@@ -304,7 +341,7 @@ stages:
       - >-
         python -m icil.machine ${item.machine} stages/ebm.py --env ${item.env}
         --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
-        --out runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/ebm --diagnostics results/setups/${item.machine}/${item.env}/${item.setup}/ebm.json
     deps:
       - stages/demos.py
       - stages/ebm.py
@@ -331,6 +368,8 @@ stages:
     outs:
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      - results/setups/${item.machine}/${item.env}/${item.setup}/ebm.json:
+          cache: false
 
   setup_train:
     matrix:
@@ -343,8 +382,10 @@ stages:
       --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
       --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      --summary results/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}.csv --curves results/setups/${item.machine}/${item.env}/${item.setup}/curves/${item.method}.csv
     deps:
       - stages/train.py
+      - src/icil/results.py
       - src/icil/machine.py
       - src/icil/training.py
       - src/icil/methods
@@ -365,6 +406,10 @@ stages:
       - envs.${item.env}
     outs:
       - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - results/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}.csv:
+          cache: false
+      - results/setups/${item.machine}/${item.env}/${item.setup}/curves/${item.method}.csv:
+          cache: false
 
   setup_evaluate:
     matrix:
@@ -375,8 +420,8 @@ stages:
     cmd: >-
       python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
       --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
-      --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
-      --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+      --experts data/experts/${item.env} --table3 results/table3/${item.env}.json --setup ${item.setup}
+      --set 'evaluate.train_split_envs=[${item.env}]' --out results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/machine.py
@@ -390,6 +435,7 @@ stages:
       - src/icil/seeding.py
       - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
       - data/experts/${item.env}
+      - results/table3/${item.env}.json
     params:
       - envs.${item.env}
       - spurious
@@ -399,7 +445,8 @@ stages:
       - experts.random_baseline
       - methods.${item.method}
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+      - results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv:
+          cache: false
 
   # The set-up study (reproducibility): the released switches alone, the methods of studies.setup.switch_methods,
   # on each machine of studies.setup.machines (python -m icil.machine: a CPU capability and operator choice).
@@ -415,7 +462,7 @@ stages:
       - >-
         python -m icil.machine ${item.machine} stages/ebm.py --env ${item.env}
         --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
-        --out runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+        --out runs/setups/${item.machine}/${item.env}/${item.setup}/ebm --diagnostics results/setups/${item.machine}/${item.env}/${item.setup}/ebm.json
     deps:
       - stages/demos.py
       - stages/ebm.py
@@ -442,6 +489,8 @@ stages:
     outs:
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      - results/setups/${item.machine}/${item.env}/${item.setup}/ebm.json:
+          cache: false
 
   switch_train:
     matrix:
@@ -454,8 +503,10 @@ stages:
       --demos runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
       --ebm runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
       --out runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      --summary results/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}.csv --curves results/setups/${item.machine}/${item.env}/${item.setup}/curves/${item.method}.csv
     deps:
       - stages/train.py
+      - src/icil/results.py
       - src/icil/machine.py
       - src/icil/training.py
       - src/icil/methods
@@ -476,6 +527,10 @@ stages:
       - envs.${item.env}
     outs:
       - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - results/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}.csv:
+          cache: false
+      - results/setups/${item.machine}/${item.env}/${item.setup}/curves/${item.method}.csv:
+          cache: false
 
   switch_evaluate:
     matrix:
@@ -486,8 +541,8 @@ stages:
     cmd: >-
       python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
       --model runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
-      --experts data/experts/${item.env} --setup ${item.setup} --set 'evaluate.train_split_envs=[${item.env}]'
-      --out runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+      --experts data/experts/${item.env} --table3 results/table3/${item.env}.json --setup ${item.setup}
+      --set 'evaluate.train_split_envs=[${item.env}]' --out results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/machine.py
@@ -501,6 +556,7 @@ stages:
       - src/icil/seeding.py
       - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
       - data/experts/${item.env}
+      - results/table3/${item.env}.json
     params:
       - envs.${item.env}
       - spurious
@@ -510,24 +566,25 @@ stages:
       - experts.random_baseline
       - methods.${item.method}
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+      - results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv:
+          cache: false
 
   report:
     cmd: >-
-      python stages/report.py --eval runs/eval --noise runs/noise --ebm runs/ebm --train runs/train
-      --experts data/experts --setups runs/setups --out reports
+      python stages/report.py --eval results/eval --noise results/noise --ebm results/ebm --train results/train
+      --table3 results/table3 --setups results/setups --out reports
     deps:
       - stages/report.py
       - src/icil/figures.py
       - src/icil/stats.py
       - src/icil/claims.py
       - src/icil/setup_study.py
-      - runs/setups/${studies.setup.reference_machine}
-      - runs/eval
-      - runs/noise
-      - runs/ebm
-      - runs/train
-      - data/experts
+      - results/setups/${studies.setup.reference_machine}
+      - results/eval
+      - results/noise
+      - results/ebm
+      - results/train
+      - results/table3
     params:
       - report
       - grid.envs
@@ -562,13 +619,13 @@ stages:
 
   # The cross-machine reproduction: the set-up study's two machines, cell by cell and claim by claim.
   cross_machine:
-    cmd: python stages/cross_machine.py --setups runs/setups --out reports
+    cmd: python stages/cross_machine.py --setups results/setups --out reports
     deps:
       - stages/cross_machine.py
       - src/icil/claims.py
       - src/icil/setup_study.py
       - src/icil/stats.py
-      - runs/setups
+      - results/setups
     params:
       - report
       - studies.setup

@@ -1,4 +1,5 @@
-"""Stage `ebm`: the energy model of every member's expert observations (appendix B, Algorithm 1)."""
+"""Stage `ebm`: the energy model of every member's expert observations (appendix B, Algorithm 1) into
+``--out``, its diagnostics into ``--diagnostics`` (a small git-tracked result, results/ebm/<task>.json)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from icil.training import Member, MemberData
 
 
 def main() -> None:
-    args = parse_args("Fit the energy model of every member's demonstrations.", "env", "demos", "out")
+    args = parse_args("Fit the energy model of every member's demonstrations.", "env", "demos", "out",
+                      "diagnostics")
     params = setup(args.params, args.set)
     cfg = params.ebm
     try:
@@ -40,9 +42,9 @@ def main() -> None:
         summary = {k: float(np.mean(v)) for k, v in diag.items()}
         with atomic_dir(Path(args.out)) as tmp:
             save_energy(tmp / "model.pt", args.env, members, cfg, demos.obs_dim, fit.state_dict)
-            write_json(tmp / "diagnostics.json", {"env": args.env, "summary": summary,
-                                                  "members": [{**m.__dict__, **{k: v[i] for k, v in diag.items()}}
-                                                              for i, m in enumerate(members)]})
+        write_json(Path(args.diagnostics), {"env": args.env, "summary": summary,
+                                            "members": [{**m.__dict__, **{k: v[i] for k, v in diag.items()}}
+                                                        for i, m in enumerate(members)]})
         tracker.log_metrics({f"energy_{k}": v for k, v in summary.items()})
         steps = np.arange(1, cfg.iterations + 1)
         tracker.log_children([
@@ -54,7 +56,7 @@ def main() -> None:
                       "energy_pos": (steps[::10], history.energy_pos[::10, i].numpy()),
                       "energy_neg": (steps[::10], history.energy_neg[::10, i].numpy())})
             for i, m in enumerate(members)])
-        tracker.log_artifact(Path(args.out) / "diagnostics.json")
+        tracker.log_artifact(Path(args.diagnostics))
     print(f"ebm {args.env}: mean energy expert {summary['expert']:.3f}, random {summary['random']:.3f}, "
           f"samples {summary['samples']:.3f}; expert below random for "
           f"{sum(diag['expert_below_random'])}/{len(members)} members")

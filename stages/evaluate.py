@@ -36,7 +36,7 @@ def slice_metrics(table: pd.DataFrame) -> dict[str, float]:
 
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
-                      "out", setups=True, optional=("metrics",))
+                      "table3", "out", setups=True, optional=("metrics",))
     params = setup(args.params, args.set, args.setup)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
@@ -47,7 +47,7 @@ def main() -> None:
     if ckpt.method != args.method or ckpt.env != args.env:
         raise SystemExit(f"error: {args.model} holds {ckpt.env}/{ckpt.method}, not {args.env}/{args.method}")
     experts = Path(args.experts)
-    table3 = read_json(experts / "table3.json", "Table 3 measurements")
+    table3 = read_json(Path(args.table3), "Table 3 measurements")
     random_ret = table3[params.experts.random_baseline]["mean"]
     expert_ret = table3["expert"]["mean"]
     model_file, vecnorm = expert_files(experts)

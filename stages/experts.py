@@ -1,4 +1,5 @@
-"""Stage `experts`: train (or load) the SB3 demonstrator of one task and measure Table 3."""
+"""Stage `experts`: train (or load) the SB3 demonstrator of one task into ``--out`` and measure its
+Table 3 row into ``--table3`` (a small git-tracked result, results/table3/<task>.json)."""
 
 from __future__ import annotations
 
@@ -16,19 +17,20 @@ from icil.tracking import Tracker, flatten, stage_run
 
 
 def main() -> None:
-    args = parse_args("Train or load the expert of one task and measure Table 3.", "env", "out")
+    args = parse_args("Train or load the expert of one task and measure Table 3.", "env", "out", "table3")
     params = setup(args.params, args.set)
     gym_id = params.env(args.env).gym_id
     out = Path(args.out)
     with stage_run(params.tracking.enabled, repo_root(), "experts", f"experts@{args.env}",
                    {"env": args.env}, params.tracking.experiment_prefix) as tracker:
         with atomic_dir(out) as tmp:
-            measure(args.env, gym_id, params, tmp, tracker)
-        tracker.log_artifact(out / "table3.json")
+            table3 = measure(args.env, gym_id, params, tmp, tracker)
+        write_json(Path(args.table3), table3)
+        tracker.log_artifact(Path(args.table3))
 
 
-def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) -> None:
-    """Train or copy the expert into ``tmp`` and write its Table 3 row there."""
+def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) -> dict:
+    """Train or copy the expert into ``tmp``; its Table 3 row."""
     agent = params.experts.agents[env]
     tracker.log_params(flatten({"env": gym_id, "agent": agent, "table3_episodes": params.experts.table3_episodes}))
     if agent.pretrained:
@@ -49,7 +51,7 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
                     "eval_history": [list(map(float, h)) for h in result.eval_history]}
         for steps, mean, _ in result.eval_history:
             tracker.log_metrics({"eval_mean_return": mean}, step=int(steps))
-        tracker.log_metrics({"training_wall_seconds": result.wall_seconds})  # not in table3.json: outputs stay deterministic
+        tracker.log_metrics({"training_wall_seconds": result.wall_seconds})  # not in the Table 3 file: outputs stay deterministic
     vecnorm = tmp / VECNORMALIZE_FILE
     expert = ExpertPolicy.load(tmp / MODEL_FILE, vecnorm if vecnorm.exists() else None)
     episodes, task = agent.table3_episodes or params.experts.table3_episodes, params.env(env)
@@ -62,11 +64,11 @@ def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) 
                          params.train.network.hidden, params.train.network.activation, params.experts.seed)
     table3 = {"env": env, "gym_id": gym_id, "algo": agent.algo, "training": training,
               "paper_random": agent.paper_random, "paper_expert": agent.paper_expert, **row}
-    write_json(tmp / "table3.json", table3)
     tracker.log_metrics({f"{who}_{k}": v for who in ("expert", "untrained_network", "uniform")
                          for k, v in row[who].items()})
     print(f"{env}: expert {row['expert']['mean']:.2f} ± {row['expert']['std']:.2f}, "
           f"untrained net {row['untrained_network']['mean']:.2f}, uniform {row['uniform']['mean']:.2f}")
+    return table3
 
 
 def train_atari(gym_id: str, agent, seed: int, tmp: Path) -> dict:

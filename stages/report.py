@@ -1,4 +1,5 @@
-"""Stage `report`: every figure and table, from the evaluation outputs only (never from MLflow)."""
+"""Stage `report`: every figure and table, from the small result tables under ``results/`` only
+(never from MLflow, never from the trained models)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ def read_csvs(paths: list[Path]) -> pd.DataFrame:
 def table3_rows(folder: Path, envs: list[str]) -> list[dict]:
     rows = []
     for env in envs:
-        t3 = read_json(folder / env / "table3.json", "Table 3 measurements")
+        t3 = read_json(folder / f"{env}.json", "Table 3 measurements")
         info = task_info(t3["gym_id"])
         rows.append({"env": env, "gym_id": t3["gym_id"], "obs_dim": info.state_dim, "n_actions": info.n_actions,
                      "expert_algo": t3["algo"].upper(), "expert_mean": t3["expert"]["mean"],
@@ -49,7 +50,7 @@ def table3_rows(folder: Path, envs: list[str]) -> list[dict]:
 def ebm_rows(folder: Path, envs: list[str]) -> list[dict]:
     rows = []
     for env in envs:
-        diag = read_json(folder / env / "diagnostics.json", "energy-model diagnostics")
+        diag = read_json(folder / f"{env}.json", "energy-model diagnostics")
         members = diag["members"]
         rows.append({"env": env, "expert": float(np.mean([m["expert"] for m in members])),
                      "random": float(np.mean([m["random"] for m in members])),
@@ -59,13 +60,13 @@ def ebm_rows(folder: Path, envs: list[str]) -> list[dict]:
 
 
 def energy_term_rows(train: Path, envs: list[str], methods: list[str], scaled: pd.DataFrame) -> list[dict]:
-    """Per task and ICIL variant trained there (methods whose members.csv has the energy diagnostics): how
+    """Per task and ICIL variant trained there (methods whose members' table has the energy diagnostics): how
     often the energy term prefers the expert's action, its action gap against its spread, and the
     variant's mean scaled test return."""
     rows = []
     for env in envs:
         for method in methods:
-            path = train / env / method / "members.csv"
+            path = train / env / f"{method}.csv"
             if not path.exists():
                 continue
             table = pd.read_csv(path)
@@ -82,7 +83,8 @@ def energy_term_rows(train: Path, envs: list[str], methods: list[str], scaled: p
 
 
 def main() -> None:
-    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "train", "experts", "setups", "out")
+    args = parse_args("Draw the figures and tables.", "eval", "noise", "ebm", "train", "table3", "setups",
+                      "out")
     params = setup(args.params, args.set)
     cfg, grid, studies = params.report, params.grid, params.studies
     boot = {"n_boot": cfg.n_boot, "confidence": cfg.confidence, "seed": cfg.seed}
@@ -100,7 +102,7 @@ def main() -> None:
                           for n in studies.noise_sizes for m in studies.noise_methods])
     figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", **boot)
     atomic_write_text(out / "table3.md", "# Table 3: environments, demonstrators and random policies\n\n"
-                      + figures.table3_markdown(table3_rows(Path(args.experts), grid.envs)) + "\n")
+                      + figures.table3_markdown(table3_rows(Path(args.table3), grid.envs)) + "\n")
     n_traj = studies.noise_n_traj
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
                       + figures.summary_markdown(with_ablation, **boot)

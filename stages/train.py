@@ -1,4 +1,6 @@
-"""Stage `train`: every member (N_traj x repetition) of one (task, method) as one batched model."""
+"""Stage `train`: every member (N_traj x repetition) of one (task, method) as one batched model into
+``--out``; the members' table into ``--summary`` and the curves per N_traj into ``--curves`` (small
+git-tracked results, :mod:`icil.results`)."""
 
 from __future__ import annotations
 
@@ -10,14 +12,16 @@ import pandas as pd
 from icil.data import demos as demo_io
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
+from icil.results import curves_table
 from icil.seeding import member_seed
-from icil.stage import atomic_dir, parse_args, provenance_columns, repo_root, setup
+from icil.stage import atomic_dir, atomic_write_text, parse_args, provenance_columns, repo_root, setup
 from icil.tracking import ChildRun, flatten, stage_run
 from icil.training import Member, TrainJob, save_checkpoint, train_parallel
 
 
 def main() -> None:
-    args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "ebm", "out")
+    args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "ebm", "out",
+                      "summary", "curves")
     params = setup(args.params, args.set)
     method_cfg = params.method(args.method)
     demos_path = Path(args.demos)
@@ -50,7 +54,9 @@ def main() -> None:
         with atomic_dir(Path(args.out)) as tmp:
             save_checkpoint(tmp / "model.pt", args.method, args.env, task, result)
             np.savez(tmp / "history.npz", iterations=result.iterations, **result.history)
-            table.to_csv(tmp / "members.csv", index=False)
+        atomic_write_text(Path(args.summary), table.to_csv(index=False))
+        curves = curves_table(result.iterations, result.history, [m.n_traj for m in members], result.failed)
+        atomic_write_text(Path(args.curves), curves.to_csv(index=False))
         tracker.log_metrics({"wall_seconds": result.wall_seconds, "failed_members": int(result.failed.sum()),
                              "final_loss_mean": float(np.nanmean(result.history["loss"][-1]))})
         tracker.log_children([

@@ -166,8 +166,9 @@ def test_the_experts_stage_measures_an_atari_task_from_a_pinned_model(tmp_path) 
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(data))
     out = tmp_path / "experts"
     proc = subprocess.run([sys.executable, str(REPO / "stages" / "experts.py"), "--env", "beamrider", "--out", str(out),
-                           "--params", str(tmp_path / "params.yaml")], capture_output=True, text=True, cwd=tmp_path)
+                           "--table3", str(tmp_path / "table3.json"), "--params", str(tmp_path / "params.yaml")],
+                          capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    table3 = json.loads((out / "table3.json").read_text())
+    table3 = json.loads((tmp_path / "table3.json").read_text())
     assert {"expert", "untrained_network", "uniform"} <= set(table3) and table3["expert"]["episodes"] == 2
     assert table3["paper_expert"] == "1623.80 ± 482.27" and (out / "model.zip").exists()

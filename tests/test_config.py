@@ -76,8 +76,9 @@ def test_stage_stops_before_any_work_and_names_the_key(tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, str(REPO / "stages" / "train.py"), "--env", "cartpole", "--method", "bc",
                            "--demos", str(tmp_path / "missing.npz"), "--ebm", str(tmp_path / "ebm"),
-                           "--out", str(out), "--params", str(path)],
+                           "--out", str(out), "--summary", str(tmp_path / "s.csv"), "--curves", str(tmp_path / "c.csv"),
+                           "--params", str(path)],
                           capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode != 0
     assert "'train.iterations'" in proc.stderr
-    assert not out.exists()
+    assert not out.exists() and not (tmp_path / "s.csv").exists()

@@ -162,7 +162,7 @@ def test_failed_save_leaves_no_model(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
 def test_experts_stage_outputs_are_byte_identical(tmp_path: Path) -> None:
     """Two runs of the experts stage training a DQN from scratch (tiny profile, ``pretrained`` set to null):
-    every output file has the same bytes (no wall time in table3.json; the model zip without timestamps,
+    every output file has the same bytes (no wall time in the Table 3 file; the model zip without timestamps,
     machine description or memory addresses). With the pinned demonstrator the model is its bytes."""
     import hashlib
     import sys
@@ -175,9 +175,10 @@ def test_experts_stage_outputs_are_byte_identical(tmp_path: Path) -> None:
 
     def stage(out: Path, *overrides: str) -> dict[str, str]:
         sets = [arg for o in overrides for arg in ("--set", o)]
-        run([sys.executable, str(REPO / "stages/experts.py"), "--env", "cartpole", "--out", str(out),
-             "--params", str(params), *sets], cwd=REPO, env=stage_env(MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/m.db"))
-        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())}
+        run([sys.executable, str(REPO / "stages/experts.py"), "--env", "cartpole", "--out", str(out / "expert"),
+             "--table3", str(out / "table3.json"), "--params", str(params), *sets], cwd=REPO,
+            env=stage_env(MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/m.db"))
+        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.rglob("*")) if p.is_file()}
 
     scratch = [stage(tmp_path / f"run{i}", "experts.agents.cartpole.pretrained=null") for i in range(2)]
     assert scratch[0] == scratch[1]

@@ -56,7 +56,8 @@ def test_train_stage_logs_parent_and_member_runs_to_a_server(mlflow_server: str,
     tiny_params(params)
     out = tmp_path / "train"
     run([sys.executable, str(REPO / "stages" / "train.py"), "--env", "cartpole", "--method", "bc",
-         "--demos", str(cartpole_demos), "--ebm", str(tmp_path / "ebm"), "--out", str(out), "--params", str(params)],
+         "--demos", str(cartpole_demos), "--ebm", str(tmp_path / "ebm"), "--out", str(out),
+         "--summary", str(tmp_path / "members.csv"), "--curves", str(tmp_path / "curves.csv"), "--params", str(params)],
         tmp_path, env=stage_env(MLFLOW_TRACKING_URI=mlflow_server))
     assert (out / "model.pt").exists() and not (tmp_path / "mlflow.db").exists()
     client = MlflowClient(tracking_uri=mlflow_server)

@@ -43,7 +43,7 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
                  "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md",
                  "ebm_diagnostics.md", "setup_study.md", "claims.md", "cross_machine.md", "metrics.json"):
         assert (root / "reports" / name).stat().st_size > 100
-    table = pd.read_csv(root / "runs/eval/cartpole/bc.csv")
+    table = pd.read_csv(root / "results/eval/cartpole/bc.csv")
     members = len(params.grid.n_traj) * params.grid.repetitions
     assert len(table) == 2 * members and set(table.split) == {"test", "train"}
     assert table.scaled_return.notna().all()
@@ -70,13 +70,13 @@ def test_setup_study_runs_on_both_machines_and_compares_them(repo: tuple[Path, s
     params = OmegaConf.load(root / "params.yaml")
     study = params.studies.setup
     for machine in study.machines:
-        table = pd.read_csv(root / f"runs/setups/{machine}/cartpole/released/eval/icil.csv")
+        table = pd.read_csv(root / f"results/setups/{machine}/cartpole/released/eval/icil.csv")
         assert set(table.split) == {"test", "train"} and table.scaled_return.notna().all()
-        operators = set(pd.read_csv(root / f"runs/setups/{machine}/cartpole/released/train/icil/members.csv")
+        operators = set(pd.read_csv(root / f"results/setups/{machine}/cartpole/released/train/icil.csv")
                         .run_operators)
         assert operators == {"torch"} if machine.endswith("-torch") else operators <= {"ours", "torch"}
-    native = pd.read_csv(root / "runs/setups/native/cartpole/released/eval/bc.csv").run_cpu_capability
-    lowered = pd.read_csv(root / "runs/setups/lower-torch/cartpole/released/eval/bc.csv").run_cpu_capability
+    native = pd.read_csv(root / "results/setups/native/cartpole/released/eval/bc.csv").run_cpu_capability
+    lowered = pd.read_csv(root / "results/setups/lower-torch/cartpole/released/eval/bc.csv").run_cpu_capability
     assert set(native) != set(lowered)
     claims = (root / "reports/claims.md").read_text()
     assert all(s in claims for s in ("| grid |", "| released |"))
@@ -104,11 +104,12 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
 
 
 def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: Path) -> None:
-    """A clone holds dvc.lock but none of the outputs: `dvc repro --dry --allow-missing` reports the
-    committed results as up to date (plain `--dry` cannot hash the absent upstream outputs, DVC #9021),
-    and `dvc status` names the stages a changed key would re-run."""
+    """A clone holds dvc.lock and the small results but none of the large outputs: `dvc repro --dry
+    --allow-missing` reports the committed results as up to date (plain `--dry` cannot hash the absent
+    upstream outputs, DVC #9021), `dvc status` names the stages a changed key would re-run, and a changed
+    report key rebuilds the reports from `results/` alone, training nothing."""
     root, _ = repo
-    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock", "metrics", "reports"], root)
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock", "metrics", "reports", "results"], root)
     run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "results"], root)
     clone = tmp_path / "clone"
     run(["git", "clone", "-q", str(root), str(clone)], tmp_path)
@@ -118,6 +119,9 @@ def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: 
     assert "modified:           report" in dvc("status", "report", cwd=clone)
     assert "modified:           report" in dvc("status", "cross_machine", cwd=clone)
     assert "params.yaml" not in dvc("status", "train@cartpole-bc", cwd=clone)  # only its outputs are absent
+    rebuilt = dvc("repro", "--allow-missing", "report", "cross_machine", cwd=clone)
+    assert ran_stages(rebuilt) == {"report", "cross_machine"}
+    assert (clone / "reports/claims.md").read_text() != ""
 
 
 def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(repo: tuple[Path, str]) -> None:

@@ -29,14 +29,16 @@ def test_corrupt_demonstrations_are_named(tmp_path: Path) -> None:
     bad = tmp_path / "corrupt.npz"
     bad.write_bytes(b"PK\x03\x04 definitely not a zip")
     proc = run_stage("train", "--env", "cartpole", "--method", "bc", "--demos", str(bad),
-                     "--ebm", str(tmp_path / "ebm"), "--out", str(tmp_path / "out"), cwd=tmp_path)
+                     "--ebm", str(tmp_path / "ebm"), "--out", str(tmp_path / "out"),
+                     "--summary", str(tmp_path / "s.csv"), "--curves", str(tmp_path / "c.csv"), cwd=tmp_path)
     assert proc.returncode != 0 and str(bad) in proc.stderr
     assert not (tmp_path / "out").exists()
 
 
 def test_missing_checkpoint_is_named(tmp_path: Path) -> None:
     proc = run_stage("evaluate", "--env", "cartpole", "--method", "bc", "--model", str(tmp_path / "m"),
-                     "--experts", str(tmp_path / "e"), "--out", str(tmp_path / "o.csv"), cwd=tmp_path)
+                     "--experts", str(tmp_path / "e"), "--table3", str(tmp_path / "t.json"),
+                     "--out", str(tmp_path / "o.csv"), cwd=tmp_path)
     assert proc.returncode != 0 and str(tmp_path / "m" / "model.pt") in proc.stderr
 
 

@@ -1,7 +1,7 @@
 """The set-up study's results: reading them, its figure and tables, and the cross-machine comparison.
 
 The study's stages (dvc.yaml `setup_*`, `switch_*`) write one evaluation CSV per
-``runs/setups/<machine>/<env>/<set-up>/eval/<method>.csv``; :func:`read_study` gathers one machine's
+``results/setups/<machine>/<env>/<set-up>/eval/<method>.csv``; :func:`read_study` gathers one machine's
 into a table with ``setup`` and ``machine`` columns.
 """
 
