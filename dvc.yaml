@@ -575,6 +575,7 @@ stages:
       --table3 results/table3 --setups results/setups --out reports
     deps:
       - stages/report.py
+      - src/icil/results.py
       - src/icil/figures.py
       - src/icil/stats.py
       - src/icil/claims.py
@@ -634,6 +635,174 @@ stages:
           cache: false
     metrics:
       - reports/cross_machine.json:
+          cache: false
+
+  # BeamRider (appendix E.1-E.2), opt-in: one stage per task of `atari.tasks` (none by default), run
+  # with the profile `atari.profile` (its overrides of the other sections: `atari.profiles`).
+  atari_experts:
+    matrix:
+      env: ${atari.tasks}
+    cmd: >-
+      python stages/experts.py --env ${item.env} --profile ${atari.profile} --out data/experts/${item.env}
+      --table3 results/atari/${item.env}/table3.json
+    deps:
+      - stages/experts.py
+      - src/icil/experts.py
+      - src/icil/atari_expert.py
+      - src/icil/table3.py
+      - src/icil/envs
+      - src/icil/nn
+    params:
+      - envs.${item.env}
+      - experts
+      - train.network
+      - atari.profile
+      - atari.profiles
+    outs:
+      - data/experts/${item.env}
+      - results/atari/${item.env}/table3.json:
+          cache: false
+
+  atari_demos:
+    matrix:
+      env: ${atari.tasks}
+    cmd: >-
+      python stages/demos.py --env ${item.env} --profile ${atari.profile} --experts data/experts/${item.env}
+      --out data/demos/${item.env}.npz
+    deps:
+      - stages/demos.py
+      - src/icil/data/frames.py
+      - src/icil/data/demos.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/seeding.py
+      - data/experts/${item.env}
+    params:
+      - envs.${item.env}
+      - spurious.next_state_horizon
+      - demos
+      - grid.seed
+      - atari.profile
+      - atari.profiles
+    outs:
+      - data/demos/${item.env}.npz
+
+  atari_ebm:
+    matrix:
+      env: ${atari.tasks}
+    cmd: >-
+      python stages/ebm.py --env ${item.env} --profile ${atari.profile} --demos data/demos/${item.env}.npz
+      --out runs/ebm/${item.env} --diagnostics results/atari/${item.env}/ebm.json
+    deps:
+      - stages/ebm.py
+      - src/icil/ebm.py
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data
+      - src/icil/seeding.py
+      - data/demos/${item.env}.npz
+    params:
+      - envs.${item.env}
+      - ebm
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+      - atari.profile
+      - atari.profiles
+    outs:
+      - runs/ebm/${item.env}
+      - results/atari/${item.env}/ebm.json:
+          cache: false
+
+  atari_train:
+    matrix:
+      env: ${atari.tasks}
+      method: ${atari.methods}
+    cmd: >-
+      python stages/train.py --env ${item.env} --method ${item.method} --profile ${atari.profile}
+      --demos data/demos/${item.env}.npz --ebm runs/ebm/${item.env} --out runs/train/${item.env}/${item.method}
+      --summary results/atari/${item.env}/train/${item.method}.csv
+      --curves results/atari/${item.env}/curves/${item.method}.csv
+    deps:
+      - stages/train.py
+      - src/icil/results.py
+      - src/icil/training.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data
+      - src/icil/ebm.py
+      - src/icil/seeding.py
+      - data/demos/${item.env}.npz
+      - runs/ebm/${item.env}
+    params:
+      - envs.${item.env}
+      - grid.n_traj
+      - grid.repetitions
+      - grid.seed
+      - train
+      - methods.${item.method}
+      - atari.profile
+      - atari.profiles
+    outs:
+      - runs/train/${item.env}/${item.method}
+      - results/atari/${item.env}/train/${item.method}.csv:
+          cache: false
+      - results/atari/${item.env}/curves/${item.method}.csv:
+          cache: false
+
+  atari_evaluate:
+    matrix:
+      env: ${atari.tasks}
+      method: ${atari.methods}
+    cmd: >-
+      python stages/evaluate.py --env ${item.env} --method ${item.method} --profile ${atari.profile}
+      --model runs/train/${item.env}/${item.method} --experts data/experts/${item.env}
+      --table3 results/atari/${item.env}/table3.json --out results/atari/${item.env}/eval/${item.method}.csv
+    deps:
+      - stages/evaluate.py
+      - src/icil/evaluation.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data
+      - src/icil/seeding.py
+      - runs/train/${item.env}/${item.method}
+      - data/experts/${item.env}
+      - results/atari/${item.env}/table3.json
+    params:
+      - envs.${item.env}
+      - evaluate
+      - grid.seed
+      - experts.random_baseline
+      - methods.${item.method}
+      - atari.profile
+      - atari.profiles
+    outs:
+      - results/atari/${item.env}/eval/${item.method}.csv:
+          cache: false
+
+  atari_report:
+    matrix:
+      env: ${atari.tasks}
+    cmd: >-
+      python stages/atari_report.py --env ${item.env} --profile ${atari.profile} --results results/atari/${item.env}
+      --out reports
+    deps:
+      - stages/atari_report.py
+      - src/icil/results.py
+      - src/icil/figures.py
+      - src/icil/stats.py
+      - results/atari/${item.env}
+    params:
+      - report
+      - atari
+    outs:
+      - reports/${item.env}.md:
+          cache: false
+      - reports/figure_${item.env}.png:
           cache: false
 
   # The healthcare experiment (appendix E.1, docs/mimic.md): MIMIC-III mechanical ventilation.

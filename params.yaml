@@ -15,6 +15,12 @@ envs:
   acrobot: {gym_id: Acrobot-v1}
   cartpole: {gym_id: CartPole-v1}
   lunarlander: {gym_id: LunarLander-v3}   # v2 is removed from gymnasium 1.x (docs/deviations.md)
+  beamrider:                # the image task (appendix E.1), run by the `atari_*` stages when `atari.tasks` names it
+    gym_id: BeamRiderNoFrameskip-v4   # with our frame skip (docs/deviations.md)
+    encoder: {channels: [32, 64, 64], kernels: [8, 4, 3], strides: [4, 2, 1], features: 64, activation: relu}
+    decoder: {start: [64, 7, 7], channels: [64, 32], kernels: [3, 4, 8], strides: [1, 2, 4], activation: relu}
+    atari: {frame_skip: 4, screen_size: 84, noop_max: 30, frame_stack: 4, train_angles: [10.0, -10.0],
+            test_angle: 0.0, rotate: preprocessed, fill: 0, max_episode_steps: 27000, pool: 8, memory_gb: 8.0}
 
 spurious:                   # noise variables = factors x the last 3 state variables
   n_noise: 3
@@ -81,6 +87,13 @@ experts:                    # Table 3 and the demonstrators (SB3, raw state)
       hyperparams: {n_steps: 1024, batch_size: 64, gae_lambda: 0.98, gamma: 0.999, n_epochs: 4, ent_coef: 0.01}
       paper_random: "-452.22 ± 61.24"
       paper_expert: "271.71 ± 17.88"
+    beamrider:              # RL Zoo's Atari PPO (src/icil/atari_expert.py); no pinned expert yet
+      algo: ppo
+      pretrained: null
+      max_timesteps: 10000000
+      table3_episodes: 100
+      paper_random: "754.84 ± 214.85"
+      paper_expert: "1623.80 ± 482.27"
 
 demos:
   trajectories_per_env: 200   # 10 disjoint repetitions x max n_traj (20)
@@ -200,6 +213,30 @@ studies:                    # appendix F
     switch_methods: [bc, icil]
     machines: [native, lower-torch]  # the study once per machine: native, and one CPU capability lower
     reference_machine: native        # with our operators off (the cross-machine reproduction)
+
+atari:                      # BeamRider (appendix E.1-E.2), opt-in: the `atari_*` stages run for these tasks
+  tasks: []                 # [beamrider] turns it on (`dvc exp run -S 'atari.tasks=[beamrider]'`)
+  methods: *grid_methods
+  profile: reduced          # the profile below its stages run with; label of every BeamRider result
+  profiles:                 # name -> overrides of params keys (as --set); add a line to add a profile
+    paper:                  # the paper's settings (appendix E.2): 50 members, 10k iterations, 300 games; a GPU job
+      runtime.device: cuda
+      ebm.buffer_size: 1000            # 10k frame stacks per member would take 56 GB (docs/deviations.md)
+      evaluate.train_split_envs: [beamrider]
+    reduced:                # a 2-core CPU in hours (every reduction of the paper's budget)
+      grid.n_traj: [5, 10]
+      grid.repetitions: 2
+      demos.trajectories_per_env: 20
+      train.iterations: 500
+      train.batch_size: 32
+      ebm.iterations: 100
+      ebm.langevin_steps: 10
+      ebm.batch_size: 32
+      ebm.buffer_size: 1000
+      evaluate.test_episodes: 3
+      evaluate.train_episodes: 3
+      evaluate.train_split_envs: [beamrider]
+      envs.beamrider.atari.max_episode_steps: 5000
 
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:

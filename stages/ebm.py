@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from icil.data import demos as demo_io
-from icil.ebm import NonFiniteEnergyError, fit_parallel, pooled_observations, save_energy
+from icil.config import ConfigError
+from icil.data.pooled import pooled_observations
+from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
 from icil.seeding import member_seed
-from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
+from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, write_json
 from icil.tracking import ChildRun, flatten, stage_run
 from icil.training import Member, MemberData
 
@@ -18,30 +19,28 @@ from icil.training import Member, MemberData
 def main() -> None:
     args = parse_args("Fit the energy model of every member's demonstrations.", "env", "demos", "out",
                       "diagnostics")
-    params = setup(args.params, args.set)
+    params = setup(args.params, args.set, profile=args.profile)
     cfg = params.ebm
-    try:
-        demos = demo_io.load(Path(args.demos))
-    except demo_io.DemoFormatError as err:
-        raise SystemExit(f"error: {err}") from None
+    demos = load_demos(Path(args.demos))
+    encoder = params.env(args.env).encoder
     grid = params.grid
     members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
                for r in range(grid.repetitions)]
     stride = params.demos.trajectories_per_env // grid.repetitions
-    data, counts = pooled_observations(MemberData.from_demos(demos, members, stride))
+    pool = pooled_observations(MemberData.from_demos(demos, members, stride))
     tags = {"env": args.env}
     with stage_run(params.tracking.enabled, repo_root(), "ebm", f"ebm@{args.env}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm": cfg, "n_members": len(members)}))
         try:
-            fit = fit_parallel(data, counts, cfg, [m.seed for m in members], params.runtime.n_workers(),
-                               params.runtime.progress, args.env, params.runtime.device)
-        except NonFiniteEnergyError as err:
+            fit = fit_parallel(pool, cfg, [m.seed for m in members], params.runtime.n_workers(),
+                               params.runtime.progress, args.env, params.runtime.device, encoder)
+        except (NonFiniteEnergyError, ConfigError) as err:
             raise SystemExit(f"error: {err}") from None
         history, diag = fit.history, fit.diagnostics
         summary = {k: float(np.mean(v)) for k, v in diag.items()}
         with atomic_dir(Path(args.out)) as tmp:
-            save_energy(tmp / "model.pt", args.env, members, cfg, demos.obs_dim, fit.state_dict)
+            save_energy(tmp / "model.pt", args.env, members, cfg, pool.obs_shape, fit.state_dict, encoder)
         write_json(Path(args.diagnostics), {"env": args.env, "summary": summary,
                                             "members": [{**m.__dict__, **{k: v[i] for k, v in diag.items()}}
                                                         for i, m in enumerate(members)]})

@@ -37,7 +37,7 @@ def slice_metrics(table: pd.DataFrame) -> dict[str, float]:
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
                       "table3", "out", setups=True, optional=("metrics",))
-    params = setup(args.params, args.set, args.setup)
+    params = setup(args.params, args.set, args.setup, args.profile)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
     try:
@@ -52,6 +52,7 @@ def main() -> None:
     expert_ret = table3["expert"]["mean"]
     model_file, vecnorm = expert_files(experts)
     root = params.grid.seed
+    atari = params.env(args.env).atari
     train_episodes = params.evaluate.train_episodes if args.env in params.evaluate.train_split_envs else 0
     splits = {"test": params.evaluate.test_episodes, "train": train_episodes}
     ok = [i for i, failed in enumerate(ckpt.failed) if not failed]
@@ -63,7 +64,9 @@ def main() -> None:
         for start in range(0, len(ok), per_chunk):
             chunk = ok[start:start + per_chunk]
             members = [ckpt.members[i] for i in chunk]
-            if split == "test":
+            if atari is not None:  # the frames turned by the test angle, or by training environment 0's
+                envs = []
+            elif split == "test":
                 envs = [EvalEnv(spurious.test_matrix(spec, held_out_env_seed(root, args.env, m.repetition)),
                                 spurious.env_index_value(spec, None)) for m in members]
             else:
@@ -73,7 +76,9 @@ def main() -> None:
                                 select_state(ckpt.state_dict, chunk), gym_id, envs, seeds, spec,
                                 str(model_file), str(vecnorm) if vecnorm else None,
                                 derive_seed(root, args.env, "eval-state-noise", split, start),
-                                params.runtime.torch_threads, params.runtime.progress, params.runtime.device))
+                                params.runtime.torch_threads, params.runtime.progress, params.runtime.device,
+                                atari, 0.0 if atari is None else
+                                atari.test_angle if split == "test" else atari.train_angles[0]))
             keys.append((split, chunk))
     results = map_in_processes(run_eval_job, jobs, params.runtime.n_workers())
 

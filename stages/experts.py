@@ -18,7 +18,7 @@ from icil.tracking import Tracker, flatten, stage_run
 
 def main() -> None:
     args = parse_args("Train or load the expert of one task and measure Table 3.", "env", "out", "table3")
-    params = setup(args.params, args.set)
+    params = setup(args.params, args.set, profile=args.profile)
     gym_id = params.env(args.env).gym_id
     out = Path(args.out)
     with stage_run(params.tracking.enabled, repo_root(), "experts", f"experts@{args.env}",

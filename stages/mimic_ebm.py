@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from icil.data.pooled import PooledVectors
 from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
 from icil.mimic.experiment import ENV, members, pooled_rows
 from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, write_json
@@ -28,7 +29,7 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm_mimic": cfg, "n_members": len(group)}))
         try:
-            fit = fit_parallel(data, counts, cfg, [m.seed for m in group], params.runtime.n_workers(),
+            fit = fit_parallel(PooledVectors(data, counts), cfg, [m.seed for m in group], params.runtime.n_workers(),
                                params.runtime.progress, ENV, params.runtime.device)
         except NonFiniteEnergyError as err:
             raise SystemExit(f"error: {err}") from None

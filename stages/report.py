@@ -10,6 +10,7 @@ import pandas as pd
 
 from icil import claims, figures, setup_study
 from icil.envs.registry import task_info
+from icil.results import read_csvs
 from icil.stage import (
     atomic_write_text,
     parse_args,
@@ -23,14 +24,6 @@ from icil.tracking import stage_run
 OUTPUTS = ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
            "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md", "ebm_diagnostics.md",
            "setup_study.md", "claims.md", "metrics.json", "summary.csv")
-
-
-def read_csvs(paths: list[Path]) -> pd.DataFrame:
-    """The evaluate stage's CSVs, concatenated; a missing one names itself."""
-    for path in paths:
-        if not path.exists():
-            raise SystemExit(f"error: evaluation output not found: {path} (run `dvc repro`)")
-    return pd.concat([pd.read_csv(p) for p in paths], ignore_index=True)
 
 
 def table3_rows(folder: Path, envs: list[str]) -> list[dict]:

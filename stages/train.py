@@ -22,7 +22,7 @@ from icil.training import Member, TrainJob, save_checkpoint, train_parallel
 def main() -> None:
     args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "ebm", "out",
                       "summary", "curves")
-    params = setup(args.params, args.set)
+    params = setup(args.params, args.set, profile=args.profile)
     method_cfg = params.method(args.method)
     demos_path = Path(args.demos)
     try:
@@ -30,7 +30,7 @@ def main() -> None:
     except demo_io.DemoFormatError as err:
         raise SystemExit(f"error: {err}") from None
     env_cfg = params.env(args.env)
-    task = TaskSpec(demos.observations.shape[1:], task_info(demos.meta["gym_id"]).n_actions, demos.n_envs,
+    task = TaskSpec(demos.obs_shape, task_info(demos.meta["gym_id"]).n_actions, demos.n_envs,
                     env_cfg.encoder, env_cfg.decoder, args.env)
     grid = params.grid
     members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj

@@ -25,15 +25,16 @@ def cartpole_energy(cartpole_demos: Path, tmp_path_factory: pytest.TempPathFacto
 
     from icil.config import EBMConfig
     from icil.data import demos as demo_io
-    from icil.ebm import PCDTrainer, pooled_observations, save_energy
+    from icil.data.pooled import pooled_observations
+    from icil.ebm import PCDTrainer, save_energy
     from icil.training import MemberData
 
     cfg = EBMConfig(iterations=20, langevin_steps=5, buffer_size=200)
-    data, counts = pooled_observations(MemberData.from_demos(demo_io.load(cartpole_demos), TEST_MEMBERS, 3))
-    trainer = PCDTrainer(data, counts, cfg, [m.seed for m in TEST_MEMBERS])
+    pool = pooled_observations(MemberData.from_demos(demo_io.load(cartpole_demos), TEST_MEMBERS, 3))
+    trainer = PCDTrainer(pool, cfg, [m.seed for m in TEST_MEMBERS])
     trainer.train()
     path = tmp_path_factory.mktemp("energy") / "model.pt"
-    save_energy(path, "cartpole", TEST_MEMBERS, cfg, data.shape[-1], trainer.model.state_dict())
+    save_energy(path, "cartpole", TEST_MEMBERS, cfg, pool.obs_shape, trainer.model.state_dict())
     return path
 
 

@@ -16,7 +16,8 @@ PROFILE = REPO / "tests" / "profiles" / "tiny.yaml"
 
 def tracked_files() -> list[str]:
     out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True).stdout
-    return [line for line in out.splitlines() if line and not line.startswith("reports/") and line != "dvc.lock"]
+    return [line for line in out.splitlines()
+            if line and not line.startswith(("reports/", "results/", "metrics/")) and line != "dvc.lock"]
 
 
 def tiny_params(dest: Path) -> None:

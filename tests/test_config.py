@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -82,3 +83,25 @@ def test_stage_stops_before_any_work_and_names_the_key(tmp_path: Path) -> None:
     assert proc.returncode != 0
     assert "'train.iterations'" in proc.stderr
     assert not out.exists() and not (tmp_path / "s.csv").exists()
+
+
+def test_an_atari_profile_overrides_the_sections_it_names() -> None:
+    reduced = load_params(REPO / "params.yaml", ["atari.tasks=[beamrider]"], profile="reduced")
+    assert reduced.grid.repetitions == 2 and reduced.train.iterations == 500
+    assert reduced.envs["beamrider"].atari.max_episode_steps == 5000
+    assert load_params(REPO / "params.yaml").train.iterations == 10_000  # no profile: the file's own values
+    override = load_params(REPO / "params.yaml", ["train.iterations=7"], profile="reduced")
+    assert override.train.iterations == 7  # --set beats the profile
+
+
+@pytest.mark.parametrize("edit, profile, key", [
+    (lambda d: None, "nonexistent", "atari.profiles.nonexistent"),
+    (lambda d: d["atari"]["profiles"]["reduced"].update({"train.iterationz": 3}), "reduced", "atari.profiles.reduced"),
+    (lambda d: d["atari"].update(tasks=["cartpole"]), None, "atari.tasks[0]"),
+    (lambda d: d["atari"].update(tasks=["beamrider"], methods=["nope"]), None, "atari.methods[0]"),
+    (lambda d: d["atari"].update(tasks=["beamrider"], profile="gpu"), None, "atari.profile"),
+])
+def test_a_bad_atari_experiment_names_the_key(tmp_path: Path, edit, profile: str | None, key: str) -> None:
+    path = write_params(tmp_path, edit)
+    with pytest.raises(ConfigError, match=re.escape(f"'{key}'")):
+        load_params(path, profile=profile)

@@ -37,7 +37,10 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
                    for m in studies.noise_methods}
                 | {n for kind in ("data", "train", "evaluate") for n in study_stages(params.studies.setup, kind)}
                 | {"report", "cross_machine", "mimic_synthetic", "mimic_extract", "mimic_ebm", "mimic_report"}
-                | {f"mimic_{s}@{m}" for s in ("train", "evaluate") for m in params.mimic.methods})
+                | {f"mimic_{s}@{m}" for s in ("train", "evaluate") for m in params.mimic.methods}
+                | {f"atari_{s}@{t}" for s in ("experts", "demos", "ebm", "report") for t in params.atari.tasks}
+                | {f"atari_{s}@{t}-{m}" for s in ("train", "evaluate") for t in params.atari.tasks
+                   for m in params.atari.methods})
     assert ran_stages(output) == expected
     for name in ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
                  "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md",
@@ -51,6 +54,10 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
     slice_metrics = OmegaConf.load(root / "metrics/cartpole/bc.json")
     assert set(slice_metrics) == {"test_return", "train_return", "test_action_match"}
     assert len(pd.read_csv(root / "reports/summary.csv")) >= len(envs) * len(methods) * len(params.grid.n_traj)
+    beamrider = pd.read_csv(root / "results/atari/beamrider/eval/icil.csv")
+    assert set(beamrider.split) == {"test", "train"} and len(beamrider) == 2 * params.grid.repetitions
+    assert beamrider.mean_return.notna().all() and beamrider.action_match.between(0, 1).all()
+    assert "profile `tiny`" in (root / "reports/beamrider.md").read_text()
     mimic = (root / "reports/mimic_table.md").read_text()
     assert "SYNTHETIC" in mimic and "ICIL (paper)" in mimic and "0.855" in mimic
 

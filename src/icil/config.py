@@ -105,6 +105,8 @@ class AtariConfig:
                           doc="rotate the 84x84 grey frame, or the raw 210x160 RGB frame before preprocessing")
     fill: int = bounded(0, ge=0, le=255, doc="grey level of the corners a rotation uncovers")
     max_episode_steps: int = bounded(27_000, ge=1, doc="steps before an episode is cut (108k frames, as SB3's zoo)")
+    pool: int = bounded(8, ge=1, doc="episodes played side by side (demonstrations and evaluation)")
+    memory_gb: float = bounded(8.0, gt=0.0, doc="bound on a demonstration pool's frames (the machines have 24 GB)")
 
 
 @dataclass
@@ -260,6 +262,18 @@ class SetupStudyConfig:
     switch_methods: list[str] = bounded([], doc="methods under the `switches` set-ups")
     machines: list[str] = bounded(["native"], doc="<capability>-<operators> (or `native`) the study runs under")
     reference_machine: str = bounded("native", doc="the machine the report's figure and verdicts use")
+
+
+@dataclass
+class AtariExperimentConfig:
+    """The Atari experiment (BeamRider, appendix E.1-E.2), opt-in: `dvc repro` runs its stages for
+    ``tasks`` only. A profile is a set of overrides (dotted params keys -> values, as ``--set``) its
+    stages run with: the paper's settings for a GPU, or a reduced budget for a 2-core CPU."""
+
+    tasks: list[str] = bounded([], doc="Atari tasks (envs entries with `atari`) to run; [] = off")
+    methods: list[str] = bounded([], doc="methods trained on them")
+    profile: str = bounded("reduced", doc="the `profiles` entry the stages run with")
+    profiles: dict[str, dict[str, Any]] = bounded({}, doc="profile name -> {dotted params key: value}")
 
 
 @dataclass

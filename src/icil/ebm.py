@@ -15,21 +15,19 @@ the released code's raw-input model.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 
-from icil.config import EBMConfig, EncoderConfig, parse_section
+from icil.config import ConfigError, EBMConfig, EncoderConfig, parse_section
+from icil.data.pooled import Pooled
 from icil.nn.batched import member_generators
 from icil.nn.factory import MemberNetwork
 from icil.parallel import map_in_processes, member_groups
 from icil.nn.optim import MemberAdam
 from icil.seeding import derive_seed
-
-if TYPE_CHECKING:
-    from icil.data.members import MemberData
 
 
 class EnergyModel(torch.nn.Module):
@@ -84,55 +82,68 @@ class NonFiniteEnergyError(RuntimeError):
 
 
 class PCDTrainer:
-    """Persistent contrastive divergence for M members at once.
+    """Persistent contrastive divergence for M members at once, on each member's pooled observations
+    (:mod:`icil.data.pooled`: vectors, or stacked frames behind the task's ``encoder``).
 
-    data: float32 [M, Nmax, D] with counts [M] valid rows per member (its pooled demonstrations).
+    The Langevin noise of one iteration is drawn ahead from each member's generator where it is small
+    (vectors); for frames, where it would take hundreds of MB, it is drawn step by step from a second
+    generator per member. The replay buffer is bounded by :data:`BUFFER_BOUND_GB` (``ebm.buffer_size``).
     """
 
-    def __init__(self, data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int],
-                 device: str = "cpu"):
+    def __init__(self, pool: Pooled, cfg: EBMConfig, seeds: list[int], device: str = "cpu",
+                 encoder: EncoderConfig | None = None):
         self.cfg = cfg
         self.device = torch.device(device)
-        data = data.to(self.device)
+        self.pool = pool.to(self.device)
         self.seeds = list(seeds)
-        self.data = data
-        self.counts = counts
-        m, _, d = data.shape
-        self.model = EnergyModel(d, cfg, seeds).to(self.device)
+        self.counts = pool.counts
+        self.shape = pool.obs_shape
+        check_buffer_memory(len(seeds), self.shape, cfg.buffer_size)
+        self.model = EnergyModel(self.shape, cfg, seeds, encoder).to(self.device)
         if cfg.scaling == "standardise":
-            on_device = counts.to(self.device)
-            mask = (torch.arange(data.shape[1], device=self.device).reshape(1, -1) < on_device.reshape(-1, 1)).unsqueeze(-1)
-            n = on_device.reshape(-1, 1, 1).float()
-            mean = (data * mask).sum(1, keepdim=True) / n
-            var = (((data - mean) * mask) ** 2).sum(1, keepdim=True) / n
+            mean, var = self.pool.moments()
             self.model.mean.copy_(mean)
             self.model.std.copy_(var.sqrt().clamp(min=1e-3))
         self.gens = member_generators([derive_seed(s, "energy-pcd") for s in seeds])
-        self.buffer = torch.stack([torch.rand(cfg.buffer_size, d, generator=g) * 2 - 1 for g in self.gens]).to(self.device)
+        self.noise_ahead = cfg.langevin_steps * cfg.batch_size * math.prod(self.shape) * 4 <= NOISE_AHEAD_BYTES
+        self.noise_gens = None if self.noise_ahead else member_generators([derive_seed(s, "energy-langevin")
+                                                                            for s in seeds])
+        self.buffer = torch.stack([torch.rand(cfg.buffer_size, *self.shape, generator=g) * 2 - 1
+                                   for g in self.gens]).to(self.device)
         self.opt = MemberAdam(self.model.parameters(), cfg.learning_rate)
-        self.offsets = (torch.arange(m) * data.shape[1]).reshape(m, 1).to(self.device)
 
-    def _draws(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per member: positive rows, buffer slots, reinit mask, fresh starts, Langevin noise."""
-        cfg, d = self.cfg, self.data.shape[2]
+    def _draws(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Per member: positive rows, buffer slots, reinit mask, fresh starts, Langevin noise (None:
+        drawn per step)."""
+        cfg = self.cfg
         pos, slots, reinit, fresh, noise = [], [], [], [], []
         for g, count in zip(self.gens, self.counts.tolist()):
             pos.append((torch.rand(cfg.batch_size, generator=g) * count).long())
             slots.append(torch.randint(cfg.buffer_size, (cfg.batch_size,), generator=g))
-            reinit.append(torch.rand(cfg.batch_size, 1, generator=g) < cfg.reinit_prob)
-            fresh.append(torch.rand(cfg.batch_size, d, generator=g) * 2 - 1)
-            noise.append(torch.randn(cfg.langevin_steps, cfg.batch_size, d, generator=g) * cfg.noise_std)
-        return tuple(t.to(self.device) for t in (torch.stack(pos), torch.stack(slots), torch.stack(reinit),
-                                                 torch.stack(fresh), torch.stack(noise, 1)))
+            reinit.append(torch.rand(cfg.batch_size, *([1] * len(self.shape)), generator=g) < cfg.reinit_prob)
+            fresh.append(torch.rand(cfg.batch_size, *self.shape, generator=g) * 2 - 1)
+            if self.noise_ahead:
+                noise.append(torch.randn(cfg.langevin_steps, cfg.batch_size, *self.shape, generator=g) * cfg.noise_std)
+        drawn = [torch.stack(t).to(self.device) for t in (pos, slots, reinit, fresh)]
+        return (*drawn, torch.stack(noise, 1).to(self.device) if self.noise_ahead else None)
 
-    def sample(self, start: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """K Langevin steps from start [M, N, D] (standardised space); noise [K, M, N, D]."""
+    def _noise(self, noise: torch.Tensor | None, k: int) -> torch.Tensor:
+        """Langevin step k's noise [M, N, *obs_shape]."""
+        if noise is not None:
+            return noise[k]
+        cfg = self.cfg
+        return torch.stack([torch.randn(cfg.batch_size, *self.shape, generator=g) * cfg.noise_std
+                            for g in self.noise_gens]).to(self.device)
+
+    def sample(self, start: torch.Tensor, noise: torch.Tensor | None) -> torch.Tensor:
+        """K Langevin steps from start [M, N, *obs_shape] (standardised space); noise [K, M, N, *obs_shape]
+        drawn ahead, or None (drawn per step)."""
         sign = 1.0 if self.cfg.released_langevin_ascent else -1.0
         x = start
         for k in range(self.cfg.langevin_steps):
             x = x.detach().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.model.energy_scaled(x, frozen=True).sum(), x)
-            x = x + sign * self.cfg.step_size * grad + noise[k]
+            x = x + sign * self.cfg.step_size * grad + self._noise(noise, k)
         return x.detach()
 
     def step(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -144,8 +155,7 @@ class PCDTrainer:
         start = torch.where(reinit, fresh, self.buffer[rows, slots])
         negatives = self.sample(start, noise)
         self.buffer[rows, slots] = negatives
-        positives = self.model.scale(self.data.reshape(-1, self.data.shape[2])[(pos_idx + self.offsets).reshape(-1)]
-                                     .reshape(m, cfg.batch_size, -1))
+        positives = self.model.scale(self.pool.gather(pos_idx))
         e_pos = self.model.energy_scaled(positives)
         e_neg = self.model.energy_scaled(negatives)
         loss = (e_pos.mean(1) - e_neg.mean(1)
@@ -174,38 +184,44 @@ class PCDTrainer:
 
 
 ENERGY_VERSION = 2
+NOISE_AHEAD_BYTES = 16 << 20
+"""Most bytes of Langevin noise (or of diagnostic draws) drawn at once per member (vectors: all of it)."""
+ENERGY_CHUNK = 256
+"""Rows per energy evaluation of frames (diagnostics)."""
+BUFFER_BOUND_GB = 8.0
+"""Most memory of the replay buffers of one process's members."""
 
 
-def pooled_observations(data: MemberData) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each member's observations of every training environment, pooled: ([M, Nmax, D], counts [M])."""
-    if data.obs is None:
-        raise NotImplementedError("energy models of frame observations are not built yet (the PCD sampler is "
-                                  "for vector observations)")
-    m = data.n_members
-    rows = [torch.cat([data.obs[data.rows(i, e)] for e in range(data.n_envs)]) for i in range(m)]
-    counts = torch.tensor([len(r) for r in rows])
-    pooled = torch.zeros(m, int(counts.max()), data.obs.shape[-1])
-    for i, r in enumerate(rows):
-        pooled[i, : len(r)] = r
-    return pooled, counts
+def check_buffer_memory(members: int, shape: tuple[int, ...], buffer_size: int) -> None:
+    """Raise ConfigError naming ``ebm.buffer_size`` when the members' buffers exceed :data:`BUFFER_BOUND_GB`."""
+    need = members * buffer_size * math.prod(shape) * 4
+    if need > BUFFER_BOUND_GB * 2**30:
+        raise ConfigError(f"params.yaml key 'ebm.buffer_size': {members} members' replay buffers of {buffer_size} "
+                          f"observations of shape {list(shape)} take {need / 2**30:.1f} GiB, over the bound of "
+                          f"{BUFFER_BOUND_GB} GiB per process; lower it (or use more workers)")
 
 
 @torch.no_grad()
 def diagnostics(trainer: PCDTrainer, n_random: int = 1000) -> dict[str, list[float]]:
     """Mean energy per member of its expert observations, of U(-1, 1) draws in the model's input
-    space (where the sampler starts), and of the final buffer samples."""
-    model = trainer.model
-    m, _, d = trainer.data.shape
-    counts = trainer.counts.to(trainer.device)
-    mask = torch.arange(trainer.data.shape[1], device=trainer.device).reshape(1, -1) < counts.reshape(-1, 1)
-    e_data = (model(trainer.data) * mask).sum(1) / counts
-    draws = torch.stack([torch.rand(n_random, d, generator=g) * 2 - 1
+    space (where the sampler starts; ``n_random`` of them, fewer for frames) and of the final buffer
+    samples."""
+    model, m, shape = trainer.model, len(trainer.seeds), trainer.shape
+    e_data = trainer.pool.mean_energy(model)
+    n_random = n_random if math.prod(shape) * n_random * 4 <= NOISE_AHEAD_BYTES else ENERGY_CHUNK
+    draws = torch.stack([torch.rand(n_random, *shape, generator=g) * 2 - 1
                          for g in member_generators([derive_seed(s, "energy-diagnostics") for s in trainer.seeds])])
-    draws = draws.to(trainer.device)
-    e_random = model.energy_scaled(draws).mean(1)
-    e_samples = model.energy_scaled(trainer.buffer).mean(1)
+    e_random = chunked_energy(model.energy_scaled, draws.to(trainer.device)).mean(1)
+    e_samples = chunked_energy(model.energy_scaled, trainer.buffer).mean(1)
     return {"expert": e_data.tolist(), "random": e_random.tolist(), "samples": e_samples.tolist(),
             "expert_below_random": (e_data < e_random).tolist()}
+
+
+def chunked_energy(energy, x: torch.Tensor) -> torch.Tensor:
+    """energy (z [M, n, *shape] -> [M, n]) of x [M, N, *shape], :data:`ENERGY_CHUNK` rows at a time for frames."""
+    if x[0, 0].numel() * x.shape[1] * 4 <= NOISE_AHEAD_BYTES:
+        return energy(x)
+    return torch.cat([energy(x[:, i:i + ENERGY_CHUNK]) for i in range(0, x.shape[1], ENERGY_CHUNK)], 1)
 
 
 def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_shape: tuple[int, ...] | int,
@@ -249,14 +265,14 @@ class EnergyFit:
     diagnostics: dict[str, list]
 
 
-def fit_members(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int],
-                progress: bool = False, label: str = "", device: str = "cpu") -> EnergyFit:
-    """Fit the energy models of one group of members (data [M, Nmax, D], counts [M])."""
+def fit_members(pool: Pooled, cfg: EBMConfig, seeds: list[int], progress: bool = False, label: str = "",
+                device: str = "cpu", encoder: EncoderConfig | None = None) -> EnergyFit:
+    """Fit the energy models of one group of members (their pooled observations, :mod:`icil.data.pooled`)."""
     from tqdm.auto import tqdm
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    trainer = PCDTrainer(data, counts, cfg, seeds, device)
+    trainer = PCDTrainer(pool, cfg, seeds, device, encoder)
     bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [{len(seeds)} members]", disable=not progress,
                mininterval=2.0)
     history = trainer.train(bar, label)
@@ -269,27 +285,29 @@ def fit_members(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds:
 class EnergyJob:
     """One group of members to fit (the arguments of :func:`fit_members`)."""
 
-    data: torch.Tensor
-    counts: torch.Tensor
+    pool: Pooled
     cfg: EBMConfig
     seeds: list[int]
     progress: bool
     label: str
     device: str
+    encoder: EncoderConfig | None = None
 
 
 def fit_job(job: EnergyJob, position: int = 0) -> EnergyFit:
     """:func:`fit_members` of one job (a worker's entry point)."""
-    return fit_members(job.data, job.counts, job.cfg, job.seeds, job.progress, job.label, job.device)
+    return fit_members(job.pool, job.cfg, job.seeds, job.progress, job.label, job.device, job.encoder)
 
 
-def fit_parallel(data: torch.Tensor, counts: torch.Tensor, cfg: EBMConfig, seeds: list[int], workers: int,
-                 progress: bool = False, label: str = "", device: str = "cpu") -> EnergyFit:
-    """:func:`fit_members` with the members split over ``workers`` processes (results unchanged)."""
+def fit_parallel(pool: Pooled, cfg: EBMConfig, seeds: list[int], workers: int, progress: bool = False,
+                 label: str = "", device: str = "cpu", encoder: EncoderConfig | None = None) -> EnergyFit:
+    """:func:`fit_members` with the members split over ``workers`` processes (results unchanged); a
+    replay buffer over the memory bound stops before any work (ConfigError naming the key)."""
     groups = member_groups(len(seeds), workers)
+    check_buffer_memory(max(len(g) for g in groups), pool.obs_shape, cfg.buffer_size)
     if len(groups) == 1:
-        return fit_members(data, counts, cfg, seeds, progress, label, device)
-    jobs = [EnergyJob(data[g].clone(), counts[g].clone(), cfg, [seeds[i] for i in g], progress, label, device)
+        return fit_members(pool, cfg, seeds, progress, label, device, encoder)
+    jobs = [EnergyJob(pool.select(list(g)), cfg, [seeds[i] for i in g], progress, label, device, encoder)
             for g in groups]
     parts = map_in_processes(fit_job, jobs)
     return EnergyFit(

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from icil.config import SpuriousConfig
+from icil.config import AtariConfig, SpuriousConfig
 from icil.envs import spurious
 from icil.envs.registry import make_batch_env
 from icil.envs.rollout import rollout
@@ -81,6 +81,42 @@ def evaluate_members(method: Method, env_id: str, envs: list[EvalEnv],
                          result.lengths.reshape(k, episodes).mean(1))
 
 
+def evaluate_atari_members(method: Method, gym_id: str, config: AtariConfig, angle: float,
+                           expert: Callable[[np.ndarray], np.ndarray], seeds: list[np.ndarray],
+                           progress: bool = True, position: int = 0) -> MemberReturns:
+    """Roll out every member of ``method`` on an Atari task whose frames are turned by ``angle``: member k
+    plays ``len(seeds[k])`` games, ``config.pool`` slots at a time; the members see the turned frames, the
+    expert's action on the unturned ones gives the action match."""
+    from icil.envs.atari import AtariPoolEnv
+
+    k, episodes = method.n_members, len(seeds[0])
+    returns, lengths = np.zeros((k, episodes)), np.zeros((k, episodes))
+    matches, steps = np.zeros(k), np.zeros(k)
+    bar = tqdm(total=k * episodes, desc=f"games {k}x{episodes}", disable=not progress, leave=False,
+               mininterval=2.0, position=position)
+    for first in range(0, episodes, config.pool):
+        chunk = range(first, min(first + config.pool, episodes))
+        env = AtariPoolEnv(gym_id, config, angle, k * len(chunk))
+        try:
+            @torch.inference_mode()
+            def act(states: np.ndarray, active: np.ndarray) -> np.ndarray:
+                shown = torch.from_numpy(env.shown()).to(method.device).float().div_(255.0)
+                logits = method.policy_logits(shown.reshape(k, len(chunk), *shown.shape[1:]))
+                actions = logits.argmax(-1).reshape(-1).cpu().numpy()
+                hit = np.zeros(len(states))
+                hit[active] = expert(states[active]) == actions[active]
+                matches[:] += hit.reshape(k, -1).sum(1)
+                steps[:] += active.reshape(k, -1).sum(1)
+                return actions
+
+            result = rollout(env, act, np.concatenate([s[list(chunk)] for s in seeds]), progress=bar)
+        finally:
+            env.close()
+        returns[:, list(chunk)] = result.returns.reshape(k, -1)
+        lengths[:, list(chunk)] = result.lengths.reshape(k, -1)
+    bar.close()
+    return MemberReturns(returns.mean(1), returns.std(1), matches / np.maximum(steps, 1), lengths.mean(1))
+
 
 @dataclass(frozen=True)
 class EvalJob:
@@ -102,6 +138,9 @@ class EvalJob:
     torch_threads: int = 1
     progress: bool = True
     device: str = "cpu"
+    atari: AtariConfig | None = None
+    """An Atari task: ``envs`` and ``spec`` are unused, the frames are turned by ``angle``."""
+    angle: float = 0.0
 
 
 def run_eval_job(job: EvalJob, position: int = 0) -> MemberReturns:
@@ -115,5 +154,8 @@ def run_eval_job(job: EvalJob, position: int = 0) -> MemberReturns:
     method = load_method(job.method, job.method_config, job.task, job.train, job.members, job.state_dict).to(job.device)
     expert = ExpertPolicy.load(Path(job.expert_model),
                                Path(job.expert_vecnormalize) if job.expert_vecnormalize else None)
+    if job.atari is not None:
+        return evaluate_atari_members(method, job.env_id, job.atari, job.angle, expert.act, job.seeds,
+                                      job.progress, position)
     return evaluate_members(method, job.env_id, job.envs, job.spec, expert.act, job.seeds, job.noise_seed,
                             job.progress, position)

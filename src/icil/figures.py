@@ -40,7 +40,7 @@ METHOD_LABELS = {
     "icil": "ICIL",
     "icil_released": "ICIL (released code)",
 }
-ENV_LABELS = {"cartpole": "CartPole", "acrobot": "Acrobot", "lunarlander": "LunarLander"}
+ENV_LABELS = {"cartpole": "CartPole", "acrobot": "Acrobot", "lunarlander": "LunarLander", "beamrider": "BeamRider"}
 
 # Fixed (colour, marker) per method: a base method and its IRM variant share a hue
 # (dark / light), ICIL is red; unknown methods get a stable hash-picked fallback.

@@ -7,11 +7,13 @@ imports the other's caller.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from icil.config import (
+    AtariExperimentConfig,
     ConfigError,
     DemosConfig,
     MAX_ROTATION_DEGREES,
@@ -46,6 +48,7 @@ SECTIONS: dict[str, type] = {
     "evaluate": EvaluateConfig,
     "report": ReportConfig,
     "studies": StudiesConfig,
+    "atari": AtariExperimentConfig,
     "runtime": RuntimeConfig,
     "tracking": TrackingConfig,
 }
@@ -75,6 +78,7 @@ class Params:
     evaluate: EvaluateConfig
     report: ReportConfig
     studies: StudiesConfig
+    atari: AtariExperimentConfig
     runtime: RuntimeConfig
     tracking: TrackingConfig
     method_kinds: dict[str, str] = field(default_factory=dict)
@@ -96,12 +100,28 @@ class Params:
 
 
 def load_params(path: Path | str = "params.yaml", overrides: list[str] | None = None,
-                setup: str | None = None) -> Params:
+                setup: str | None = None, profile: str | None = None) -> Params:
     """Read and validate the whole params file (every section, so a typo anywhere stops early).
     ``setup`` names a set-up of the set-up study (``studies.setup.setups``): its overrides replace
-    the matching keys of ``spurious``."""
+    the matching keys of ``spurious``; ``profile`` names a profile of the Atari experiment
+    (``atari.profiles``): its dotted keys override the file's, and ``overrides`` override both."""
     path = Path(path)
     data = read_params(path, overrides)
+    params = _validated(data, setup)  # the file itself first, so that its own errors are not the profile's
+    if profile is None:
+        return params
+    profiles = params.atari.profiles
+    if profile not in profiles:
+        raise ConfigError(f"params.yaml key 'atari.profiles.{profile}': unknown profile (have {sorted(profiles)})")
+    changes = [f"{key}={json.dumps(value)}" for key, value in (profiles[profile] or {}).items()]
+    try:
+        return _validated(read_params(path, [*changes, *(overrides or [])]), setup)
+    except ConfigError as err:
+        raise ConfigError(f"params.yaml key 'atari.profiles.{profile}' (with its overrides): {err}") from None
+
+
+def _validated(data: dict[str, Any], setup: str | None) -> Params:
+    """The params of the plain containers ``data``, every section and cross-check validated."""
     setups = ((data.get("studies") or {}).get("setup") or {}).get("setups") or {}
     if setup is not None:
         if setup not in setups:
@@ -197,6 +217,18 @@ def _check_setup_study(p: Params) -> None:
 
 
 def _check_atari(p: Params) -> None:
+    exp = p.atari
+    for i, task in enumerate(exp.tasks):
+        if task not in p.envs or p.envs[task].atari is None:
+            raise ConfigError(f"params.yaml key 'atari.tasks[{i}]': {task!r} has no section with `atari` under 'envs'")
+        if task not in p.experts.agents:
+            raise ConfigError(f"params.yaml key 'atari.tasks[{i}]': {task!r} has no section under 'experts.agents'")
+    for i, method in enumerate(exp.methods):
+        if method not in p.methods:
+            raise ConfigError(f"params.yaml key 'atari.methods[{i}]': {method!r} has no section under 'methods'")
+    if exp.tasks and exp.profile not in exp.profiles:
+        raise ConfigError(f"params.yaml key 'atari.profile': {exp.profile!r} is not one of atari.profiles "
+                          f"({sorted(exp.profiles)})")
     for name, env in p.envs.items():
         if env.atari is None:
             continue

@@ -4,9 +4,18 @@ fresh clone rebuilds every figure and table from them without retraining)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+
+def read_csvs(paths: list[Path]) -> pd.DataFrame:
+    """Result tables (an evaluate stage's CSVs), concatenated; a missing one exits naming itself."""
+    for path in paths:
+        if not path.exists():
+            raise SystemExit(f"error: evaluation output not found: {path} (run `dvc repro`)")
+    return pd.concat([pd.read_csv(p) for p in paths], ignore_index=True)
 
 
 def curves_table(iterations: np.ndarray, history: dict[str, np.ndarray], n_traj: Sequence[int],

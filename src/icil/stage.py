@@ -60,7 +60,7 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None, set
                optional: tuple[str, ...] = ()) -> argparse.Namespace:
     """``flags`` are required ``--name value`` options, ``optional`` ones default to None; ``--params``
     defaults to params.yaml; with ``setups``, ``--setup NAME`` applies a set-up of the set-up study to
-    ``spurious``."""
+    ``spurious``; ``--profile NAME`` runs with a profile of the Atari experiment (``atari.profiles``)."""
     parser = argparse.ArgumentParser(description=description)
     for flag in flags:
         parser.add_argument(f"--{flag}", required=True)
@@ -69,20 +69,23 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None, set
     if setups:
         parser.add_argument("--setup", default=None, metavar="NAME",
                             help="a set-up of studies.setup.setups whose overrides replace spurious keys")
+    parser.add_argument("--profile", default=None, metavar="NAME",
+                        help="a profile of atari.profiles whose overrides apply (the Atari experiment's stages)")
     parser.add_argument("--params", default="params.yaml", help="the params file (default: params.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a params key for this run (a study's axis), e.g. spurious.n_noise=9")
     return parser.parse_args(argv)
 
 
-def setup(params_path: str, overrides: list[str] | None = None, setup_name: str | None = None) -> Params:
+def setup(params_path: str, overrides: list[str] | None = None, setup_name: str | None = None,
+          profile: str | None = None) -> Params:
     """Validate the params file (with ``overrides``) and apply the runtime settings: threads, the
     device (``runtime.device`` becomes ``cpu`` or ``cuda``) and the operators (``runtime.operators``,
     or the environment variable ICIL_OPERATORS where set; our CPU operators are built and checked
-    once here, see :mod:`icil.nn.accel`); ``setup_name`` applies a set-up of the set-up study. Exit
-    naming the key on a bad value."""
+    once here, see :mod:`icil.nn.accel`); ``setup_name`` applies a set-up of the set-up study and
+    ``profile`` a profile of the Atari experiment. Exit naming the key on a bad value."""
     try:
-        params = load_params(params_path, overrides, setup_name)
+        params = load_params(params_path, overrides, setup_name, profile)
         params.runtime.device = resolve_device(params.runtime.device)
         accel.configure(os.environ.get(accel.ENV_VAR) or params.runtime.operators)
     except (ConfigError, accel.OperatorsUnavailable) as err:

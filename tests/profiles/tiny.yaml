@@ -52,3 +52,26 @@ ebm_mimic:
 runtime:
   workers: 1
   progress: false
+atari:                      # BeamRider with a handful of frames: an expert trained for one PPO update
+  tasks: [beamrider]
+  methods: [bc, icil]
+  profile: tiny
+  profiles:
+    tiny:
+      grid.n_traj: [1]
+      grid.repetitions: 2
+      demos.trajectories_per_env: 2
+      train.iterations: 4
+      train.log_every: 2
+      ebm.iterations: 2
+      ebm.langevin_steps: 2
+      ebm.batch_size: 8
+      ebm.buffer_size: 16
+      evaluate.test_episodes: 1
+      evaluate.train_episodes: 1
+      evaluate.train_split_envs: [beamrider]
+      experts.untrained_nets: 1
+      experts.agents.beamrider.max_timesteps: 1024
+      experts.agents.beamrider.table3_episodes: 2
+      envs.beamrider.atari.max_episode_steps: 30
+      envs.beamrider.atari.pool: 2

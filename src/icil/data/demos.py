@@ -29,9 +29,12 @@ import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from icil.data.frames import FrameDemonstrations
 
 FORMAT_VERSION = 1
 ARRAYS: dict[str, tuple[int, str]] = {
@@ -72,6 +75,10 @@ class Demonstrations:
     def obs_dim(self) -> int:
         return self.observations.shape[1]
 
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return tuple(self.observations.shape[1:])
+
     def episodes_per_env(self) -> np.ndarray:
         """Episodes in each training environment's pool, int64 [E]."""
         return np.bincount(self.episode_env, minlength=self.n_envs)
@@ -97,9 +104,14 @@ def save(demos: Demonstrations, path: Path) -> None:
     write_archive(path, {**demos.meta, "format_version": FORMAT_VERSION}, {k: getattr(demos, k) for k in ARRAYS})
 
 
-def load(path: Path) -> Demonstrations:
-    """Read and check a demonstration file; any problem raises :class:`DemoFormatError` naming it."""
+def load(path: Path) -> "Demonstrations | FrameDemonstrations":
+    """Read and check a demonstration file, of vectors or (``kind: frames``) of frames
+    (:mod:`icil.data.frames`); any problem raises :class:`DemoFormatError` naming it."""
     contents, meta = read_archive(path)
+    if meta.get("kind") == "frames":
+        from icil.data import frames
+
+        return frames.checked(path, contents, meta)
     if meta.get("format_version") != FORMAT_VERSION:
         raise DemoFormatError(f"demonstration file {path} has format version {meta.get('format_version')}, "
                               f"expected {FORMAT_VERSION}; re-run the demos stage")

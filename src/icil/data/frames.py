@@ -169,7 +169,11 @@ def save(demos: FrameDemonstrations, path: Path) -> None:
 
 def load(path: Path) -> FrameDemonstrations:
     """Read and check a frame demonstration file; any problem raises DemoFormatError naming it."""
-    contents, meta = read_archive(path)
+    return checked(path, *read_archive(path))
+
+
+def checked(path: Path, contents: dict[str, np.ndarray], meta: dict[str, Any]) -> FrameDemonstrations:
+    """The frame demonstrations read from ``path`` once their format and arrays pass the checks."""
     if meta.get("format_version") != FRAME_FORMAT_VERSION or meta.get("kind") != "frames":
         raise DemoFormatError(f"demonstration file {path} is not a frame demonstration file of version "
                               f"{FRAME_FORMAT_VERSION} (meta: version {meta.get('format_version')}, "

@@ -3,6 +3,7 @@
 from dataclasses import dataclass
 
 import gymnasium
+import numpy as np
 
 from icil.envs.acrobot import BatchAcrobot
 from icil.envs.batch_env import BatchEnv, GymPoolEnv
@@ -16,7 +17,7 @@ _NUMPY_ENVS: dict[str, type[BatchCartPole] | type[BatchAcrobot]] = {
 
 @dataclass(frozen=True)
 class TaskInfo:
-    """Sizes of a discrete-action task: observation width, action count, time limit."""
+    """Sizes of a discrete-action task: observation size (elements), action count, time limit (0: none)."""
 
     state_dim: int
     n_actions: int
@@ -35,12 +36,16 @@ def task_info(env_id: str) -> TaskInfo:
     if env_id in _NUMPY_ENVS:
         cls = _NUMPY_ENVS[env_id]
         return TaskInfo(cls.state_dim, cls.n_actions, cls.max_steps)
+    if env_id not in gymnasium.registry:  # an Atari id: registered by ale-py
+        from icil.envs.atari import require_ale
+
+        require_ale()
     env = gymnasium.make(env_id)
     try:
         return TaskInfo(
-            state_dim=int(env.observation_space.shape[0]),
+            state_dim=int(np.prod(env.observation_space.shape)),
             n_actions=int(env.action_space.n),
-            max_steps=int(env.spec.max_episode_steps),
+            max_steps=int(env.spec.max_episode_steps or 0),
         )
     finally:
         env.close()

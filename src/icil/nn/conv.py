@@ -33,11 +33,13 @@ def deconv_output_size(size: int, kernel: int, stride: int) -> int:
 
 
 class MemberConv(nn.Module):
-    """M independent conv layers (or transposed conv layers): weight [M, out, in, k, k] (transposed:
-    [M, in, out, k, k]), bias [M, out]; initialised like torch's layers, member m from its own generator."""
+    """G independent conv layers (or transposed conv layers): weight [G, out, in, k, k] (transposed:
+    [G, in, out, k, k]), bias [G, out]; initialised like torch's layers, layer g from ``generators[g]``.
+    With ``copies`` = C > 1 the G = M * C layers are stored [M, C, ...], so that every parameter carries
+    the member axis first (a member's weights are row m, as in :class:`icil.nn.batched.BatchedLinear`)."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int,
-                 generators: Sequence[torch.Generator], transposed: bool = False):
+                 generators: Sequence[torch.Generator], transposed: bool = False, copies: int = 1):
         super().__init__()
         self.in_channels, self.out_channels, self.kernel, self.stride = in_channels, out_channels, kernel, stride
         self.transposed = transposed
@@ -47,17 +49,23 @@ class MemberConv(nn.Module):
         for g in generators:
             weights.append(uniform_members(shape, bound, [g])[0])
             biases.append(uniform_members((out_channels,), bound, [g])[0])
-        self.weight = nn.Parameter(torch.stack(weights))
-        self.bias = nn.Parameter(torch.stack(biases))
+        self.groups, self.shape = len(generators), shape
+        self.weight = nn.Parameter(member_major(torch.stack(weights), copies))
+        self.bias = nn.Parameter(member_major(torch.stack(biases), copies))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [B, M*in, H, W] -> [B, M*out, H', W']."""
-        m = self.weight.shape[0]
-        weight = self.weight.reshape(-1, *self.weight.shape[2:])
+        """x [B, G*in, H, W] -> [B, G*out, H', W']."""
+        m = self.groups
+        weight = self.weight.reshape(-1, *self.shape[1:])
         bias = self.bias.reshape(-1)
         if self.transposed:
             return F.conv_transpose2d(x, weight, bias, stride=self.stride, groups=m)
         return F.conv2d(x, weight, bias, stride=self.stride, groups=m)
+
+
+def member_major(stacked: torch.Tensor, copies: int) -> torch.Tensor:
+    """[M*C, ...] -> [M, C, ...] (unchanged for C = 1)."""
+    return stacked if copies == 1 else stacked.reshape(-1, copies, *stacked.shape[1:])
 
 
 def _to_channels(x: torch.Tensor) -> torch.Tensor:
@@ -73,22 +81,23 @@ def _from_channels(x: torch.Tensor, m: int) -> torch.Tensor:
 
 
 class ConvEncoder(nn.Module):
-    """Frames [M, B, C, H, W] -> features [M, B, F]: conv layers with an activation after each, then one
-    dense layer of F units with the activation (appendix E.2's image encoder)."""
+    """Frames [G, B, C, H, W] -> features [G, B, F]: conv layers with an activation after each, then one
+    dense layer of F units with the activation (appendix E.2's image encoder); G = M * ``copies``."""
 
     def __init__(self, frame: Sequence[int], channels: Sequence[int], kernels: Sequence[int], strides: Sequence[int],
-                 features: int, activation: str, generators: Sequence[torch.Generator]):
+                 features: int, activation: str, generators: Sequence[torch.Generator], copies: int = 1):
         super().__init__()
         c, h, w = frame
         layers = []
         for out, k, s in zip(channels, kernels, strides):
-            layers.append(MemberConv(c, out, k, s, generators))
+            layers.append(MemberConv(c, out, k, s, generators, copies=copies))
             c, h, w = out, conv_output_size(h, k, s), conv_output_size(w, k, s)
         self.convs = nn.ModuleList(layers)
         self.flat_size = c * h * w
         bound = 1.0 / math.sqrt(self.flat_size)
-        self.dense_weight = nn.Parameter(uniform_members((self.flat_size, features), bound, generators))
-        self.dense_bias = nn.Parameter(uniform_members((1, features), bound, generators))
+        self.dense_weight = nn.Parameter(member_major(uniform_members((self.flat_size, features), bound, generators),
+                                                      copies))
+        self.dense_bias = nn.Parameter(member_major(uniform_members((1, features), bound, generators), copies))
         self.act = ACTIVATION_FUNCTIONS[activation]
         self.features = features
 
@@ -98,19 +107,21 @@ class ConvEncoder(nn.Module):
         for conv in self.convs:
             z = self.act(conv(z))
         flat = _from_channels(z, m).reshape(m, b, self.flat_size)
-        return self.act(torch.baddbmm(self.dense_bias, flat, self.dense_weight))
+        weight = self.dense_weight.reshape(m, self.flat_size, self.features)
+        return self.act(torch.baddbmm(self.dense_bias.reshape(m, 1, self.features), flat, weight))
 
 
 class DeconvDecoder(nn.Module):
-    """Vectors [M, B, F] -> frames [M, B, C, H, W]: the vector reshaped to ``start`` = [C0, H0, W0], then
-    transposed convolutions with the activation before each, the last linear with the frame's channels."""
+    """Vectors [G, B, F] -> frames [G, B, C, H, W]: the vector reshaped to ``start`` = [C0, H0, W0], then
+    transposed convolutions with the activation before each, the last linear with the frame's channels;
+    G = M * ``copies``."""
 
     def __init__(self, start: Sequence[int], channels: Sequence[int], kernels: Sequence[int], strides: Sequence[int],
-                 frame_channels: int, activation: str, generators: Sequence[torch.Generator]):
+                 frame_channels: int, activation: str, generators: Sequence[torch.Generator], copies: int = 1):
         super().__init__()
         self.start = tuple(start)
         sizes = [start[0], *channels, frame_channels]
-        self.deconvs = nn.ModuleList(MemberConv(i, o, k, s, generators, transposed=True)
+        self.deconvs = nn.ModuleList(MemberConv(i, o, k, s, generators, transposed=True, copies=copies)
                                      for i, o, k, s in zip(sizes[:-1], sizes[1:], kernels, strides))
         self.act = ACTIVATION_FUNCTIONS[activation]
 

@@ -90,7 +90,7 @@ class MemberNetwork(nn.Module):
         if is_frame(in_shape):
             check_encoder(self.in_shape, encoder, encoder_key)
             self.encoder = ConvEncoder(in_shape, encoder.channels, encoder.kernels, encoder.strides, encoder.features,
-                                       encoder.activation, copy_generators)
+                                       encoder.activation, copy_generators, copies)
             mlp_in = encoder.features
         else:
             mlp_in = math.prod(in_shape)
@@ -102,7 +102,7 @@ class MemberNetwork(nn.Module):
         self.mlp = BatchedMLP(mlp_in + extra_in, mlp_out, spec.hidden, spec.activation, generators, copies)
         if is_frame(out_shape):
             self.decoder = DeconvDecoder(decoder.start, decoder.channels, decoder.kernels, decoder.strides,
-                                         out_shape[0], decoder.activation, copy_generators)
+                                         out_shape[0], decoder.activation, copy_generators, copies)
 
     def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None, frozen: bool = False,
                 twice_differentiable: bool = False) -> torch.Tensor:

@@ -1,0 +1,55 @@
+"""Stage `atari_report`: an Atari task's table (in the shape of the paper's) and figure, labelled with
+the profile its stages ran under, from its small results under ``results/atari/<task>/`` only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from icil import figures
+from icil.envs.registry import task_info
+from icil.results import read_csvs
+from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setup
+from icil.tracking import stage_run
+
+
+def table3_row(t3: dict, frame: tuple[int, ...]) -> dict:
+    """Table 3's row of an Atari task (its observation: the stacked frames the imitators see)."""
+    return {"env": t3["env"], "gym_id": t3["gym_id"], "obs_dim": "x".join(map(str, frame)),
+            "n_actions": task_info(t3["gym_id"]).n_actions, "expert_algo": t3["algo"].upper(),
+            "expert_mean": t3["expert"]["mean"], "expert_std": t3["expert"]["std"],
+            "untrained_net_mean": t3["untrained_network"]["mean"], "untrained_net_std": t3["untrained_network"]["std"],
+            "uniform_mean": t3["uniform"]["mean"], "uniform_std": t3["uniform"]["std"],
+            "paper_random": t3["paper_random"], "paper_expert": t3["paper_expert"]}
+
+
+def main() -> None:
+    args = parse_args("The table and figure of an Atari task.", "env", "results", "out")
+    params = setup(args.params, args.set, profile=args.profile)
+    profile, atari = args.profile, params.env(args.env).atari
+    results, out = Path(args.results), Path(args.out)
+    df = read_csvs([results / "eval" / f"{m}.csv" for m in params.atari.methods])
+    boot = {"n_boot": params.report.n_boot, "confidence": params.report.confidence, "seed": params.report.seed}
+    label = figures.env_label(args.env)
+    figure = out / f"figure_{args.env}.png"
+    figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, **boot)
+    frame = (atari.frame_stack, atari.screen_size, atari.screen_size)
+    t3 = read_json(results / "table3.json", "Table 3 measurements")
+    n_members = len(params.grid.n_traj) * params.grid.repetitions
+    text = (f"# {label} (profile `{profile}`)\n\n"
+            f"Every method on {label}, profile `{profile}` (`atari.profiles.{profile}`: {n_members} members per "
+            f"method, {params.train.iterations} iterations, {params.evaluate.test_episodes} test games per member). "
+            f"Training environments' frames turned by {atari.train_angles} degrees, the test environment's by "
+            f"{atari.test_angle}; the expert plays the unturned frames.\n\n"
+            "## Table 3 row\n\n" + figures.table3_markdown([table3_row(t3, frame)]) + "\n"
+            "## Scaled return in the test environment\n\n" + figures.summary_markdown(df, **boot) + "\n"
+            f"![{label}]({figure.name})\n")
+    atomic_write_text(out / f"{args.env}.md", text)
+    with stage_run(params.tracking.enabled, repo_root(), "atari_report", f"atari_report@{args.env}",
+                   {"env": args.env, "profile": profile}, params.tracking.experiment_prefix) as tracker:
+        for path in (out / f"{args.env}.md", figure):
+            tracker.log_artifact(path)
+    print(f"atari_report {args.env} (profile {profile}): {len(df)} evaluation rows -> {out}")
+
+
+if __name__ == "__main__":
+    main()
