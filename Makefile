@@ -34,4 +34,5 @@ ui: install  # make ui UI_PORT=5001 (UI_HOST=0.0.0.0 to serve beyond this machin
 bench: install
 	python benchmarks/train_throughput.py
 	python benchmarks/rollout_speed.py
+	python benchmarks/cnn_throughput.py
 	python benchmarks/mimic_memory.py
