@@ -20,6 +20,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 install: $(VENV)/.installed
 
 repro: install
+	python -m icil.params params.yaml
 	dvc repro
 
 test: install

@@ -24,9 +24,11 @@ stages:
       - experts.agents.${item.env}
       - train.network
     outs:
-      - data/experts/${item.env}
+      - data/experts/${item.env}:
+          persist: true
       - results/table3/${item.env}.json:
           cache: false
+          persist: true
 
   demos:
     matrix:
@@ -46,7 +48,8 @@ stages:
       - demos
       - grid.seed
     outs:
-      - data/demos/${item.env}.npz
+      - data/demos/${item.env}.npz:
+          persist: true
 
   ebm:
     matrix:
@@ -68,9 +71,11 @@ stages:
       - grid.repetitions
       - grid.seed
     outs:
-      - runs/ebm/${item.env}
+      - runs/ebm/${item.env}:
+          persist: true
       - results/ebm/${item.env}.json:
           cache: false
+          persist: true
 
   train:
     matrix:
@@ -101,11 +106,14 @@ stages:
       - methods.${item.method}
       - envs.${item.env}
     outs:
-      - runs/train/${item.env}/${item.method}
+      - runs/train/${item.env}/${item.method}:
+          persist: true
       - results/train/${item.env}/${item.method}.csv:
           cache: false
+          persist: true
       - results/curves/${item.env}/${item.method}.csv:
           cache: false
+          persist: true
 
   evaluate:
     matrix:
@@ -139,9 +147,11 @@ stages:
     outs:
       - results/eval/${item.env}/${item.method}.csv:
           cache: false
+          persist: true
     metrics:
       - metrics/${item.env}/${item.method}.json:
           cache: false
+          persist: true
 
   # Figure 5: ICIL's ablation variants (methods entries with `variant_of: icil`) on one task.
   ablation_train:
@@ -173,11 +183,14 @@ stages:
       - methods.${item.method}
       - envs.${studies.ablation_env}
     outs:
-      - runs/train/${studies.ablation_env}/${item.method}
+      - runs/train/${studies.ablation_env}/${item.method}:
+          persist: true
       - results/train/${studies.ablation_env}/${item.method}.csv:
           cache: false
+          persist: true
       - results/curves/${studies.ablation_env}/${item.method}.csv:
           cache: false
+          persist: true
 
   ablation_evaluate:
     matrix:
@@ -209,6 +222,7 @@ stages:
     outs:
       - results/eval/${studies.ablation_env}/${item.method}.csv:
           cache: false
+          persist: true
 
   # Figure 7: the number of noise variables, at one N_traj, on one task.
   noise_demos:
@@ -231,7 +245,8 @@ stages:
       - demos
       - grid.seed
     outs:
-      - runs/noise/${item.n_noise}/demos.npz
+      - runs/noise/${item.n_noise}/demos.npz:
+          persist: true
 
   noise_ebm:
     matrix:
@@ -254,9 +269,11 @@ stages:
       - grid.repetitions
       - grid.seed
     outs:
-      - runs/noise/${item.n_noise}/ebm
+      - runs/noise/${item.n_noise}/ebm:
+          persist: true
       - results/noise/${item.n_noise}/ebm.json:
           cache: false
+          persist: true
 
   noise_train:
     matrix:
@@ -288,11 +305,14 @@ stages:
       - methods.${item.method}
       - envs.${studies.noise_env}
     outs:
-      - runs/noise/${item.n_noise}/train/${item.method}
+      - runs/noise/${item.n_noise}/train/${item.method}:
+          persist: true
       - results/noise/${item.n_noise}/train/${item.method}.csv:
           cache: false
+          persist: true
       - results/noise/${item.n_noise}/curves/${item.method}.csv:
           cache: false
+          persist: true
 
   noise_evaluate:
     matrix:
@@ -326,6 +346,7 @@ stages:
     outs:
       - results/noise/${item.n_noise}/eval/${item.method}.csv:
           cache: false
+          persist: true
 
   # The set-up study (reproducibility): the compared set-ups, every method of studies.setup.compared_methods,
   # on each machine of studies.setup.machines (python -m icil.machine: a CPU capability and operator choice).
@@ -366,10 +387,13 @@ stages:
       - grid.repetitions
       - grid.seed
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz:
+          persist: true
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm:
+          persist: true
       - results/setups/${item.machine}/${item.env}/${item.setup}/ebm.json:
           cache: false
+          persist: true
 
   setup_train:
     matrix:
@@ -405,11 +429,14 @@ stages:
       - methods.${item.method}
       - envs.${item.env}
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}:
+          persist: true
       - results/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}.csv:
           cache: false
+          persist: true
       - results/setups/${item.machine}/${item.env}/${item.setup}/curves/${item.method}.csv:
           cache: false
+          persist: true
 
   setup_evaluate:
     matrix:
@@ -447,6 +474,7 @@ stages:
     outs:
       - results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv:
           cache: false
+          persist: true
 
   # The set-up study (reproducibility): the released switches alone, the methods of studies.setup.switch_methods,
   # on each machine of studies.setup.machines (python -m icil.machine: a CPU capability and operator choice).
@@ -487,10 +515,13 @@ stages:
       - grid.repetitions
       - grid.seed
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz:
+          persist: true
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/ebm:
+          persist: true
       - results/setups/${item.machine}/${item.env}/${item.setup}/ebm.json:
           cache: false
+          persist: true
 
   switch_train:
     matrix:
@@ -526,11 +557,14 @@ stages:
       - methods.${item.method}
       - envs.${item.env}
     outs:
-      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}
+      - runs/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}:
+          persist: true
       - results/setups/${item.machine}/${item.env}/${item.setup}/train/${item.method}.csv:
           cache: false
+          persist: true
       - results/setups/${item.machine}/${item.env}/${item.setup}/curves/${item.method}.csv:
           cache: false
+          persist: true
 
   switch_evaluate:
     matrix:
@@ -568,6 +602,7 @@ stages:
     outs:
       - results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv:
           cache: false
+          persist: true
 
   report:
     cmd: >-
@@ -576,6 +611,7 @@ stages:
     deps:
       - stages/report.py
       - src/icil/results.py
+      - src/icil/plot_data.py
       - src/icil/figures.py
       - src/icil/stats.py
       - src/icil/claims.py
@@ -594,29 +630,53 @@ stages:
     outs:
       - reports/figure3_scaled_test_return.png:
           cache: false
+          persist: true
       - reports/figure5_ablation.png:
           cache: false
+          persist: true
       - reports/figure6_train_vs_test.png:
           cache: false
+          persist: true
       - reports/figure7_noise_size.png:
           cache: false
+          persist: true
       - reports/table3.md:
           cache: false
+          persist: true
       - reports/summary.md:
           cache: false
+          persist: true
       - reports/ebm_diagnostics.md:
           cache: false
+          persist: true
       - reports/figure_setup_study.png:
           cache: false
+          persist: true
       - reports/setup_study.md:
           cache: false
+          persist: true
       - reports/claims.md:
           cache: false
+          persist: true
       - reports/summary.csv:
           cache: false
+          persist: true
+      - reports/plots/figure3.csv:
+          cache: false
+          persist: true
+      - reports/plots/figure5.csv:
+          cache: false
+          persist: true
+      - reports/plots/figure6.csv:
+          cache: false
+          persist: true
+      - reports/plots/figure7.csv:
+          cache: false
+          persist: true
     metrics:
       - reports/metrics.json:
           cache: false
+          persist: true
 
   # The cross-machine reproduction: the set-up study's two machines, cell by cell and claim by claim.
   cross_machine:
@@ -633,9 +693,11 @@ stages:
     outs:
       - reports/cross_machine.md:
           cache: false
+          persist: true
     metrics:
       - reports/cross_machine.json:
           cache: false
+          persist: true
 
   # BeamRider (appendix E.1-E.2), opt-in: one stage per task of `atari.tasks` (none by default), run
   # with the profile `atari.profile` (its overrides of the other sections: `atari.profiles`).
@@ -659,9 +721,11 @@ stages:
       - atari.profile
       - atari.profiles
     outs:
-      - data/experts/${item.env}
+      - data/experts/${item.env}:
+          persist: true
       - results/atari/${item.env}/table3.json:
           cache: false
+          persist: true
 
   atari_demos:
     matrix:
@@ -685,7 +749,8 @@ stages:
       - atari.profile
       - atari.profiles
     outs:
-      - data/demos/${item.env}.npz
+      - data/demos/${item.env}.npz:
+          persist: true
 
   atari_ebm:
     matrix:
@@ -710,9 +775,11 @@ stages:
       - atari.profile
       - atari.profiles
     outs:
-      - runs/ebm/${item.env}
+      - runs/ebm/${item.env}:
+          persist: true
       - results/atari/${item.env}/ebm.json:
           cache: false
+          persist: true
 
   atari_train:
     matrix:
@@ -745,11 +812,14 @@ stages:
       - atari.profile
       - atari.profiles
     outs:
-      - runs/train/${item.env}/${item.method}
+      - runs/train/${item.env}/${item.method}:
+          persist: true
       - results/atari/${item.env}/train/${item.method}.csv:
           cache: false
+          persist: true
       - results/atari/${item.env}/curves/${item.method}.csv:
           cache: false
+          persist: true
 
   atari_evaluate:
     matrix:
@@ -783,6 +853,7 @@ stages:
     outs:
       - results/atari/${item.env}/eval/${item.method}.csv:
           cache: false
+          persist: true
 
   atari_report:
     matrix:
@@ -802,8 +873,10 @@ stages:
     outs:
       - reports/${item.env}.md:
           cache: false
+          persist: true
       - reports/figure_${item.env}.png:
           cache: false
+          persist: true
 
   # The healthcare experiment (appendix E.1, docs/mimic.md): MIMIC-III mechanical ventilation.
   # `mimic.source` is the synthetic cohort by default, or a user's MIMIC-III v1.4 folder.
@@ -818,7 +891,8 @@ stages:
     params:
       - mimic.synthetic
     outs:
-      - data/mimic/synthetic
+      - data/mimic/synthetic:
+          persist: true
 
   mimic_extract:
     cmd: python stages/mimic_extract.py --source ${mimic.source} --out data/mimic/demos
@@ -842,7 +916,8 @@ stages:
       - mimic.features
       - mimic.environments
     outs:
-      - data/mimic/demos
+      - data/mimic/demos:
+          persist: true
 
   mimic_ebm:
     cmd: python stages/mimic_ebm.py --demos data/mimic/demos/train.npz --out runs/mimic/ebm
@@ -860,7 +935,8 @@ stages:
       - mimic.repetitions
       - grid.seed
     outs:
-      - runs/mimic/ebm
+      - runs/mimic/ebm:
+          persist: true
 
   mimic_train:
     matrix:
@@ -887,7 +963,8 @@ stages:
       - mimic_train
       - methods.${item.method}
     outs:
-      - runs/mimic/train/${item.method}
+      - runs/mimic/train/${item.method}:
+          persist: true
 
   mimic_evaluate:
     matrix:
@@ -910,7 +987,8 @@ stages:
       - mimic_train
       - methods.${item.method}
     outs:
-      - runs/mimic/eval/${item.method}.csv
+      - runs/mimic/eval/${item.method}.csv:
+          persist: true
 
   mimic_report:
     cmd: python stages/mimic_report.py --eval runs/mimic/eval --demos data/mimic/demos --out reports
@@ -929,13 +1007,54 @@ stages:
     outs:
       - reports/mimic_table.md:
           cache: false
+          persist: true
       - reports/mimic_datacard.md:
           cache: false
+          persist: true
     metrics:
       - reports/mimic_metrics.json:
           cache: false
+          persist: true
 
+# DVC plots (`dvc plots show`, `dvc plots diff <experiment>`): the figures' data with their 95% intervals
+# (template .dvc/plots/band.json: a band per method, a facet per panel, a dash per revision) and every
+# slice's training curves per N_traj (.dvc/plots/curves.json). The PNGs in reports/ draw the same data.
 plots:
+  - reports/plots/figure3.csv:
+      title: Figure 3 - scaled test return (95% bootstrap interval over repetitions)
+      template: band
+      x: n_traj
+      y: mean
+      x_label: N_traj (trajectories per training environment)
+      y_label: scaled test return
+  - reports/plots/figure5.csv:
+      title: Figure 5 - ICIL's ablations, scaled test return
+      template: band
+      x: n_traj
+      y: mean
+      x_label: N_traj
+      y_label: scaled test return
+  - reports/plots/figure6.csv:
+      title: Figure 6 - training against test environment
+      template: band
+      x: n_traj
+      y: mean
+      x_label: N_traj
+      y_label: scaled return
+  - reports/plots/figure7.csv:
+      title: Figure 7 - scaled test return against the number of noise variables
+      template: band
+      x: n_noise
+      y: mean
+      x_label: noise variables
+      y_label: scaled test return
+  - results/curves:
+      title: training loss per N_traj (mean over repetitions)
+      template: curves
+      x: iteration
+      y: loss
+      x_label: iteration
+      y_label: loss
   - reports/figure3_scaled_test_return.png
   - reports/figure5_ablation.png
   - reports/figure6_train_vs_test.png

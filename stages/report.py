@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from icil import claims, figures, setup_study
+from icil import claims, figures, plot_data, setup_study
 from icil.envs.registry import task_info
 from icil.results import read_csvs
 from icil.stage import (
@@ -24,6 +24,8 @@ from icil.tracking import stage_run
 OUTPUTS = ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
            "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md", "ebm_diagnostics.md",
            "setup_study.md", "claims.md", "metrics.json", "summary.csv")
+PLOT_DATA = ("figure3.csv", "figure5.csv", "figure6.csv", "figure7.csv")
+"""reports/plots/: the figures' data, DVC plots (dvc.yaml `plots:`)."""
 
 
 def table3_rows(folder: Path, envs: list[str]) -> list[dict]:
@@ -123,6 +125,12 @@ def main() -> None:
                       f"percentile bootstrap ({cfg.n_boot} resamples), members pooled over N_traj and paired by "
                       "(N_traj, repetition); see `src/icil/claims.py` for each test.\n\n"
                       + claims.verdicts_markdown(verdicts, figures.env_label))
+    plots = {"figure3.csv": plot_data.figure3(df, **boot),
+             "figure5.csv": plot_data.figure5(with_ablation, studies.ablation_env, ablation, **boot),
+             "figure6.csv": plot_data.figure6(df, cfg.figure6_env, cfg.figure6_methods, **boot),
+             "figure7.csv": plot_data.figure7(noise_df, **boot)}
+    for name, table in plots.items():
+        atomic_write_text(out / "plots" / name, table.to_csv(index=False))
     write_json(out / "metrics.json", figures.summary_metrics(df, **boot))
     atomic_write_text(out / "summary.csv", figures.summary_table(with_ablation, **boot).to_csv(index=False))
     with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},

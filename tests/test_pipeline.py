@@ -4,13 +4,15 @@ with real SB3 experts, real DVC and a real MLflow store; then a no-op repro and 
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
-from pipeline_utils import dvc, make_repo, run
+from pipeline_utils import dvc, make_repo, run, stage_env
 
 pytestmark = pytest.mark.slow
 
@@ -103,7 +105,7 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
     grid = {f"train@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm", "icil")}
     assert grid <= {r.data.tags["dvc.stage"] for r in parents}
     assert len([r for r in children if r.data.tags["dvc.stage"] in grid]) == 6 * 4
-    child = children[0]
+    child = next(r for r in children if r.data.tags["dvc.stage"] in grid)
     assert {"env", "method", "n_traj", "seed", "git.commit"} <= set(child.data.tags)
     curve = client.get_metric_history(child.info.run_id, "loss")
     assert len(curve) == 4 and sorted(m.step for m in curve) == [50, 100, 150, 200]
@@ -146,3 +148,26 @@ def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(re
     # a runtime-only setting changes no result, so nothing re-runs
     params.write_text(params.read_text().replace("workers: 1", "workers: 2"))
     assert ran_stages(dvc("repro", cwd=root)) == set()
+
+
+def test_a_bad_key_stops_the_stage_and_loses_no_output(repo: tuple[Path, str]) -> None:
+    """Every output is `persist: true` and written atomically: a stage stopped by a bad value in
+    params.yaml leaves what it wrote before in place, and the whole-file check names a typo in a
+    section no stage lists (`runtime`)."""
+    root, _ = repo
+    params = root / "params.yaml"
+    good = params.read_text()
+    outputs = [root / "runs/train/cartpole/bc/model.pt", root / "results/train/cartpole/bc.csv",
+               root / "results/eval/cartpole/bc.csv"]
+    before = {p: p.read_bytes() for p in outputs}
+    try:
+        params.write_text(good.replace("iterations: 200", "iterations: ten", 1))
+        proc = subprocess.run([str(Path(sys.executable).parent / "dvc"), "repro", "train@cartpole-bc",
+                               "evaluate@cartpole-bc"], cwd=root, env=stage_env(), capture_output=True, text=True)
+        assert proc.returncode != 0 and "'train.iterations'" in proc.stdout + proc.stderr
+        assert {p: p.read_bytes() for p in outputs} == before
+        params.write_text(good.replace("torch_threads: 1", "torch_thread: 1", 1))
+        check = subprocess.run([sys.executable, "-m", "icil.params", str(params)], capture_output=True, text=True)
+        assert check.returncode != 0 and "runtime" in check.stderr and "torch_thread" in check.stderr
+    finally:
+        params.write_text(good)
