@@ -47,7 +47,7 @@ def main() -> None:
         tracker.log_metrics({f"energy_{k}": v for k, v in summary.items()})
         steps = np.arange(1, cfg.iterations + 1)
         tracker.log_children([
-            ChildRun(f"ebm-{args.env}-n{m.n_traj}-r{m.repetition}",
+            ChildRun(f"n{m.n_traj}-r{m.repetition}",
                      {**tags, "n_traj": str(m.n_traj), "repetition": str(m.repetition), "seed": str(m.seed)},
                      {"n_traj": m.n_traj, "repetition": m.repetition, "seed": m.seed},
                      {f"energy_{k}": float(v[i]) for k, v in diag.items()},

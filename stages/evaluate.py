@@ -21,7 +21,7 @@ from icil.stage import (
     setup,
     write_json,
 )
-from icil.tracking import ChildRun, flatten, stage_run
+from icil.tracking import ChildRun, Link, file_digest, flatten, stage_run
 from icil.training import load_checkpoint, select_state
 
 
@@ -32,6 +32,31 @@ def slice_metrics(table: pd.DataFrame) -> dict[str, float]:
     out = {f"{split}_return": round(float(part.scaled_return.mean()), 4) for split, part in ok.groupby("split")}
     out["test_action_match"] = round(float(ok[ok.split == "test"].action_match.mean()), 4)
     return out
+
+
+def results_table(env: str, method: str, ckpt, keys: list, results: list, splits: dict[str, int], n_noise: int,
+                  random_ret: float, expert_ret: float) -> pd.DataFrame:
+    """One row per member and split: its returns, scaled return and action match (failed members: NaN
+    rows marked ``failed``), sorted by split, N_traj and repetition."""
+    rows = []
+    for (split, chunk), res in zip(keys, results):
+        for j, i in enumerate(chunk):
+            m = ckpt.members[i]
+            rows.append({"env": env, "method": method, "n_traj": m.n_traj, "repetition": m.repetition,
+                         "seed": m.seed, "split": split, "n_noise": n_noise,
+                         "mean_return": res.mean_return[j], "std_return": res.std_return[j],
+                         "scaled_return": float(scaled_return(res.mean_return[j], random_ret, expert_ret)),
+                         "action_match": res.action_match[j], "mean_length": res.mean_length[j],
+                         "n_episodes": splits[split], "failed": False})
+    for i in np.flatnonzero(ckpt.failed):
+        m = ckpt.members[i]
+        for split, episodes in splits.items():
+            if episodes:
+                rows.append({"env": env, "method": method, "n_traj": m.n_traj,
+                             "repetition": m.repetition, "seed": m.seed, "split": split, "n_noise": n_noise,
+                             "mean_return": np.nan, "std_return": np.nan, "scaled_return": np.nan,
+                             "action_match": np.nan, "mean_length": np.nan, "n_episodes": 0, "failed": True})
+    return pd.DataFrame(rows).sort_values(["split", "n_traj", "repetition"]).reset_index(drop=True)
 
 
 def main() -> None:
@@ -80,46 +105,27 @@ def main() -> None:
                                 atari, 0.0 if atari is None else
                                 atari.test_angle if split == "test" else atari.train_angles[0]))
             keys.append((split, chunk))
-    results = map_in_processes(run_eval_job, jobs, params.runtime.n_workers())
-
-    rows = []
-    for (split, chunk), res in zip(keys, results):
-        for j, i in enumerate(chunk):
-            m = ckpt.members[i]
-            rows.append({"env": args.env, "method": args.method, "n_traj": m.n_traj, "repetition": m.repetition,
-                         "seed": m.seed, "split": split, "n_noise": spec.n_noise,
-                         "mean_return": res.mean_return[j], "std_return": res.std_return[j],
-                         "scaled_return": float(scaled_return(res.mean_return[j], random_ret, expert_ret)),
-                         "action_match": res.action_match[j], "mean_length": res.mean_length[j],
-                         "n_episodes": splits[split], "failed": False})
-    for i in np.flatnonzero(ckpt.failed):
-        m = ckpt.members[i]
-        for split, episodes in splits.items():
-            if episodes:
-                rows.append({"env": args.env, "method": args.method, "n_traj": m.n_traj,
-                             "repetition": m.repetition, "seed": m.seed, "split": split, "n_noise": spec.n_noise,
-                             "mean_return": np.nan, "std_return": np.nan, "scaled_return": np.nan,
-                             "action_match": np.nan, "mean_length": np.nan, "n_episodes": 0, "failed": True})
-    table = pd.DataFrame(rows).sort_values(["split", "n_traj", "repetition"]).reset_index(drop=True)
-    table = table.assign(**provenance_columns(params))
-    out = Path(args.out)
-    atomic_write_text(out, table.to_csv(index=False))
-    if args.metrics:
-        write_json(Path(args.metrics), slice_metrics(table))
-
     tags = {"env": args.env, "method": args.method}
+    links = {"train": Link("train", "model.sha256", file_digest(Path(args.model) / "model.pt"))}
     with stage_run(params.tracking.enabled, repo_root(), "evaluate", f"evaluate@{args.env}-{args.method}", tags,
-                   params.tracking.experiment_prefix) as tracker:
+                   params.tracking.experiment_prefix, links) as tracker:
         tracker.log_params({"test_episodes": splits["test"], "train_episodes": splits["train"],
                             "random_baseline": params.experts.random_baseline, "random_return": random_ret,
                             "expert_return": expert_ret, **flatten({"spurious": spec})})
+        results = map_in_processes(run_eval_job, jobs, params.runtime.n_workers())
+        table = results_table(args.env, args.method, ckpt, keys, results, splits, spec.n_noise, random_ret,
+                              expert_ret).assign(**provenance_columns(params))
+        out = Path(args.out)
+        atomic_write_text(out, table.to_csv(index=False))
+        if args.metrics:
+            write_json(Path(args.metrics), slice_metrics(table))
         summary = table[~table.failed].groupby(["split", "n_traj"]).scaled_return.mean()
         tracker.log_metrics({f"scaled_{s}_n{n}": v for (s, n), v in summary.items()})
         children = []
         for (n_traj, rep, seed), grp in table.groupby(["n_traj", "repetition", "seed"]):
             metrics = {f"{r.split}_{k}": getattr(r, k) for r in grp.itertuples()
                        for k in ("mean_return", "scaled_return", "action_match")}
-            children.append(ChildRun(f"{args.env}-{args.method}-n{n_traj}-r{rep}",
+            children.append(ChildRun(f"n{n_traj}-r{rep}",
                                      {**tags, "n_traj": str(n_traj), "repetition": str(rep), "seed": str(seed),
                                       "failed": str(bool(grp.failed.any())).lower()},
                                      {"n_traj": n_traj, "repetition": rep, "seed": seed}, metrics))

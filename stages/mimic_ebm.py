@@ -39,7 +39,7 @@ def main() -> None:
             write_json(tmp / "diagnostics.json", {"env": ENV, "dataset": dataset, "summary": summary})
         tracker.log_metrics({f"energy_{k}": v for k, v in summary.items()})
         tracker.log_children([
-            ChildRun(f"ebm-{ENV}-r{m.repetition}", {**tags, "repetition": str(m.repetition), "seed": str(m.seed)},
+            ChildRun(f"r{m.repetition}", {**tags, "repetition": str(m.repetition), "seed": str(m.seed)},
                      {"repetition": m.repetition, "seed": m.seed},
                      {f"energy_{k}": float(v[i]) for k, v in fit.diagnostics.items()})
             for i, m in enumerate(group)])

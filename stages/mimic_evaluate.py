@@ -45,7 +45,7 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params({"average_precision": params.mimic.evaluate.average_precision, "n_steps": len(test.actions)})
         tracker.log_metrics({f"{k}_mean": float(table[k].mean()) for k in METRICS})
-        tracker.log_children([ChildRun(f"{ENV}-{args.method}-r{r.repetition}",
+        tracker.log_children([ChildRun(f"r{r.repetition}",
                                        {**tags, "repetition": str(r.repetition), "seed": str(r.seed)},
                                        {"repetition": r.repetition, "seed": r.seed},
                                        {k: getattr(r, k) for k in METRICS}) for r in table.itertuples()])

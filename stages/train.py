@@ -4,6 +4,7 @@ git-tracked results, :mod:`icil.results`)."""
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +13,11 @@ import pandas as pd
 from icil.data import demos as demo_io
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
+from icil.model_artifact import CONFIG, model_config
 from icil.results import curves_table
 from icil.seeding import member_seed
-from icil.stage import atomic_dir, atomic_write_text, parse_args, provenance_columns, repo_root, setup
-from icil.tracking import ChildRun, flatten, stage_run
+from icil.stage import atomic_dir, atomic_write_text, parse_args, provenance_columns, repo_root, setup, write_json
+from icil.tracking import ChildRun, file_digest, flatten, stage_run
 from icil.training import Member, TrainJob, save_checkpoint, train_parallel
 
 
@@ -59,8 +61,14 @@ def main() -> None:
         atomic_write_text(Path(args.curves), curves.to_csv(index=False))
         tracker.log_metrics({"wall_seconds": result.wall_seconds, "failed_members": int(result.failed.sum()),
                              "final_loss_mean": float(np.nanmean(result.history["loss"][-1]))})
+        model = Path(args.out) / "model.pt"
+        tracker.log_tags({"model.sha256": file_digest(model)})
+        tracker.log_artifact(model, "model")
+        with tempfile.TemporaryDirectory() as tmp:  # model.json beside model.pt in the run's artifacts only
+            write_json(Path(tmp) / CONFIG, model_config(params.method_kind(args.method), method_cfg, params.train))
+            tracker.log_artifact(Path(tmp) / CONFIG, "model")
         tracker.log_children([
-            ChildRun(f"{args.env}-{args.method}-n{m.n_traj}-r{m.repetition}",
+            ChildRun(f"n{m.n_traj}-r{m.repetition}",
                      {**tags, "n_traj": str(m.n_traj), "repetition": str(m.repetition), "seed": str(m.seed),
                       "failed": str(bool(result.failed[i])).lower()},
                      {"n_traj": m.n_traj, "repetition": m.repetition, "seed": m.seed},

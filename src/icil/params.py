@@ -239,3 +239,27 @@ def _check_atari(p: Params) -> None:
             if abs(angle) > MAX_ROTATION_DEGREES:
                 raise ConfigError(f"params.yaml key '{key}[{i}]': {angle} is outside "
                                   f"[-{MAX_ROTATION_DEGREES}, {MAX_ROTATION_DEGREES}] degrees")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m icil.params [params.yaml]``: validate the whole file (every section, ``runtime`` and
+    ``tracking`` included, and every Atari profile); exit 1 naming the first bad key."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(description="Validate the whole params file.")
+    parser.add_argument("path", nargs="?", default="params.yaml")
+    args = parser.parse_args(argv)
+    try:
+        params = load_params(args.path)
+        for profile in params.atari.profiles:
+            load_params(args.path, profile=profile)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{args.path}: valid")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

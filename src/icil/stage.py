@@ -109,18 +109,23 @@ def repo_root() -> Path:
 
 @contextmanager
 def atomic_dir(out: Path) -> Iterator[Path]:
-    """Yield a temp folder beside ``out``; on success it replaces ``out`` in one rename."""
+    """Yield a temp folder beside ``out``; on success it replaces ``out`` (the old one is renamed aside
+    first and removed after, so that ``out`` is missing only between two renames)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would hide outputs from the user's group
+    old = out.parent / f".{out.name}.{tmp.name}.old"
     try:
         yield tmp
         if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
+            os.replace(out, old)
         os.replace(tmp, out)
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
+        for leftover in (tmp, old):
+            if leftover.is_dir():
+                shutil.rmtree(leftover)
+            elif leftover.exists():
+                leftover.unlink()
 
 
 def _umask() -> int:

@@ -1,7 +1,10 @@
 """MLflow as an observer: parameters, metrics, curves and artifacts of every stage.
 
-One MLflow experiment per stage family (``icil/train``, ...), one parent run per DVC stage
-instance, one child run per member. Nothing in the pipeline reads MLflow back. The default
+One MLflow experiment per stage family (``icil/train``, ...; MLflow's classic machine-learning
+view), one parent run per DVC stage instance spanning its work, one child run per member (named
+``n<N_traj>-r<repetition>``). A run links to the runs it used (an evaluate run to the train run
+that wrote the model it evaluated: tags ``lineage.<name>.run_id`` and a link in its note) and
+names its DVC stage and git commit. Nothing in the pipeline reads MLflow back. The default
 store is ``sqlite:///<repository root>/mlflow.db``; ``MLFLOW_TRACKING_URI`` overrides it.
 :class:`NullTracker` is the no-op used when tracking is off or in library use.
 """
@@ -9,6 +12,7 @@ store is ``sqlite:///<repository root>/mlflow.db``; ``MLFLOW_TRACKING_URI`` over
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import socket
 import subprocess
@@ -29,7 +33,8 @@ os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 class Tracker(Protocol):
     def log_params(self, params: Mapping[str, Any]) -> None: ...
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None: ...
-    def log_artifact(self, path: Path) -> None: ...
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None: ...
+    def log_tags(self, tags: Mapping[str, str]) -> None: ...
     def log_children(self, children: list["ChildRun"]) -> None: ...
 
 
@@ -54,7 +59,10 @@ class NullTracker:
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
         pass
 
-    def log_artifact(self, path: Path) -> None:
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        pass
+
+    def log_tags(self, tags: Mapping[str, str]) -> None:
         pass
 
     def log_children(self, children: list[ChildRun]) -> None:
@@ -95,6 +103,15 @@ def git_commit(root: Path) -> str:
         return "unknown"
 
 
+def file_digest(path: Path) -> str:
+    """The sha256 of a file (hex): how a run names the model it wrote or read."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def default_tracking_uri(root: Path) -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(root / 'mlflow.db').resolve()}"
 
@@ -126,8 +143,13 @@ class MlflowTracker:
         for i in range(0, len(items), 1000):
             self.client.log_batch(run_id, metrics=items[i:i + 1000])
 
-    def log_artifact(self, path: Path) -> None:
-        self.client.log_artifact(self.run_id, str(path))
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def log_tags(self, tags: Mapping[str, str]) -> None:
+        from mlflow.entities import RunTag
+
+        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
     def log_children(self, children: list[ChildRun]) -> None:
         from mlflow.entities import Metric, Param, RunTag
@@ -170,8 +192,11 @@ class _Guarded:
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
         self._call("log_metrics", metrics, step)
 
-    def log_artifact(self, path: Path) -> None:
-        self._call("log_artifact", path)
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        self._call("log_artifact", path, artifact_path)
+
+    def log_tags(self, tags: Mapping[str, str]) -> None:
+        self._call("log_tags", tags)
 
     def log_children(self, children: list[ChildRun]) -> None:
         self._call("log_children", children)
@@ -187,10 +212,25 @@ def tracking_off(uri: str, err: BaseException) -> None:
                   stacklevel=3)
 
 
+@dataclasses.dataclass(frozen=True)
+class Link:
+    """The newest run of experiment ``<prefix>/<family>`` whose tag ``key`` is ``value`` (e.g. the train
+    run whose ``model.sha256`` is the digest of the model an evaluate stage reads)."""
+
+    family: str
+    key: str
+    value: str
+
+
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+"""Opens the experiments in MLflow's classic machine-learning view (runs, metrics, charts)."""
+
+
 @contextmanager
 def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mapping[str, str],
-              prefix: str = "icil") -> Iterator[Tracker]:
-    """A parent run for one stage instance (or a :class:`NullTracker` when disabled). Tracking never
+              prefix: str = "icil", links: Mapping[str, Link] | None = None) -> Iterator[Tracker]:
+    """A parent run for one stage instance (or a :class:`NullTracker` when disabled), open while the
+    stage works; ``links`` name the runs it builds on (tags ``lineage.<name>.run_id``). Tracking never
     fails the stage: a store that cannot be reached, read or written turns it off with one warning."""
     if not enabled:
         yield NullTracker()
@@ -198,6 +238,7 @@ def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mappi
     uri = default_tracking_uri(root)
     try:
         client, run_id, experiment_id, base = _open_run(uri, root, family, run_name, tags, prefix)
+        _link(client, run_id, prefix, links or {})
     except Exception as err:  # see _Guarded
         tracking_off(uri, err)
         yield NullTracker()
@@ -218,9 +259,7 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
     from icil.nn.device import stage_provenance
 
     client = MlflowClient(tracking_uri=uri)
-    name = f"{prefix}/{family}"
-    exp = client.get_experiment_by_name(name)
-    experiment_id = exp.experiment_id if exp else client.create_experiment(name)
+    experiment_id = _experiment(client, f"{prefix}/{family}")
     base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
             "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"),
             **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
@@ -228,6 +267,36 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
     owner = {"run.host": socket.gethostname(), "run.pid": str(os.getpid())}
     run = client.create_run(experiment_id, tags={**base, **owner, "mlflow.runName": run_name})
     return client, run.info.run_id, experiment_id, base
+
+
+def _experiment(client: Any, name: str) -> str:
+    """The id of experiment ``name`` (created if absent), in the classic machine-learning view."""
+    exp = client.get_experiment_by_name(name)
+    if exp is None:
+        return client.create_experiment(name, tags=EXPERIMENT_KIND)
+    for key, value in EXPERIMENT_KIND.items():
+        if exp.tags.get(key) != value:
+            client.set_experiment_tag(exp.experiment_id, key, value)
+    return exp.experiment_id
+
+
+def _link(client: Any, run_id: str, prefix: str, links: Mapping[str, Link]) -> None:
+    """Tag ``run_id`` with each linked run's id and write links to them into its note."""
+    lines = []
+    for name, link in links.items():
+        exp = client.get_experiment_by_name(f"{prefix}/{link.family}")
+        found = [] if exp is None else client.search_runs(
+            [exp.experiment_id], filter_string=f"tags.`{link.key}` = '{link.value}'",
+            order_by=["attributes.start_time DESC"], max_results=1)
+        if not found:
+            client.set_tag(run_id, f"lineage.{name}.run_id", "not tracked")
+            continue
+        other = found[0].info
+        client.set_tag(run_id, f"lineage.{name}.run_id", other.run_id)
+        lines.append(f"- {name}: [{found[0].data.tags.get('mlflow.runName', other.run_id)}]"
+                     f"(#/experiments/{other.experiment_id}/runs/{other.run_id})")
+    if lines:
+        client.set_tag(run_id, "mlflow.note.content", "Built on:\n" + "\n".join(lines))
 
 
 def mark_dead_runs_killed(client: Any, experiment_id: str) -> None:
