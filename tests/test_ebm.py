@@ -173,3 +173,12 @@ def test_frame_energy_model_round_trips_with_its_encoder(tmp_path: Path) -> None
 def test_a_replay_buffer_over_the_memory_bound_names_the_key() -> None:
     with pytest.raises(ConfigError, match="ebm.buffer_size"):
         PCDTrainer(frame_pool([20]), EBMConfig(buffer_size=10_000_000), [1], encoder=FRAME_ENCODER)
+
+
+def test_each_worker_draws_its_own_labelled_progress_bar(cartpole_demos: Path, capfd: pytest.CaptureFixture) -> None:
+    """Two workers' bars carry their worker number and member count (each on a line of its own)."""
+    pool = member_data(cartpole_demos, MEMBERS)
+    fit_parallel(pool, EBMConfig(iterations=3, langevin_steps=2, buffer_size=50), [m.seed for m in MEMBERS],
+                 workers=2, progress=True, label="cartpole")
+    err = capfd.readouterr().err
+    assert "ebm cartpole [worker 1: 2 members]" in err and "ebm cartpole [worker 2: 2 members]" in err

@@ -266,15 +266,15 @@ class EnergyFit:
 
 
 def fit_members(pool: Pooled, cfg: EBMConfig, seeds: list[int], progress: bool = False, label: str = "",
-                device: str = "cpu", encoder: EncoderConfig | None = None) -> EnergyFit:
+                device: str = "cpu", encoder: EncoderConfig | None = None, position: int = 0) -> EnergyFit:
     """Fit the energy models of one group of members (their pooled observations, :mod:`icil.data.pooled`)."""
     from tqdm.auto import tqdm
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     trainer = PCDTrainer(pool, cfg, seeds, device, encoder)
-    bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [{len(seeds)} members]", disable=not progress,
-               mininterval=2.0)
+    bar = tqdm(range(cfg.iterations), desc=f"ebm {label} [worker {position + 1}: {len(seeds)} members]",
+               disable=not progress, mininterval=2.0, position=position)
     history = trainer.train(bar, label)
     state = {k: v.detach().cpu().clone() for k, v in trainer.model.state_dict().items()}  # not views of the optimiser
     history = EBMHistory(*(t.cpu() for t in (history.loss, history.energy_pos, history.energy_neg)))
@@ -296,7 +296,7 @@ class EnergyJob:
 
 def fit_job(job: EnergyJob, position: int = 0) -> EnergyFit:
     """:func:`fit_members` of one job (a worker's entry point)."""
-    return fit_members(job.pool, job.cfg, job.seeds, job.progress, job.label, job.device, job.encoder)
+    return fit_members(job.pool, job.cfg, job.seeds, job.progress, job.label, job.device, job.encoder, position)
 
 
 def fit_parallel(pool: Pooled, cfg: EBMConfig, seeds: list[int], workers: int, progress: bool = False,

@@ -58,7 +58,8 @@ def evaluate_members(method: Method, env_id: str, envs: list[EvalEnv],
     env = make_batch_env(env_id, k * episodes)
     matches = np.zeros(k)
     steps = np.zeros(k)
-    bar = tqdm(total=env.max_steps, desc=f"rollout {k}x{episodes}", disable=not progress, leave=False,
+    bar = tqdm(total=env.max_steps, desc=f"rollout [worker {position + 1}: {k} members x {episodes} episodes]",
+               disable=not progress, leave=False,
                mininterval=2.0, position=position)
 
     @torch.inference_mode()
@@ -92,7 +93,8 @@ def evaluate_atari_members(method: Method, gym_id: str, config: AtariConfig, ang
     k, episodes = method.n_members, len(seeds[0])
     returns, lengths = np.zeros((k, episodes)), np.zeros((k, episodes))
     matches, steps = np.zeros(k), np.zeros(k)
-    bar = tqdm(total=k * episodes, desc=f"games {k}x{episodes}", disable=not progress, leave=False,
+    bar = tqdm(total=k * episodes, desc=f"games [worker {position + 1}: {k} members x {episodes}]",
+               disable=not progress, leave=False,
                mininterval=2.0, position=position)
     for first in range(0, episodes, config.pool):
         chunk = range(first, min(first + config.pool, episodes))

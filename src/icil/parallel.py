@@ -8,6 +8,8 @@ So no group ever holds a single member when there are two or more.
 
 Workers are started with ``spawn`` (a clean interpreter, no forked torch state) and inherit the
 parent's environment, so the operator choice made by the stage (:mod:`icil.nn.accel`) holds in them.
+They share one tqdm lock and draw their progress bars on lines of their own (``position``), so that
+the bars of a stage's workers never overwrite each other.
 """
 
 from __future__ import annotations
@@ -40,16 +42,29 @@ def map_in_processes(fn: Callable[[Any, int], R], jobs: Sequence[Any], workers: 
     one per job; in this process when that is one), in order. ``position`` is the job's progress-bar
     line among the workers. ``huge_pages``: workers run glibc's malloc on transparent huge pages
     (:func:`icil.nn.allocator.huge_pages_for_workers`)."""
+    from tqdm.auto import tqdm
+
     n = min(workers or len(jobs), len(jobs))
     positions = [i % max(n, 1) for i in range(len(jobs))]
     if n <= 1:
         return [fn(job, 0) for job in jobs]
+    context = get_context("spawn")
+    lock = context.RLock()  # the workers' bars write under one lock (tqdm's own is not spawn-safe)
+    tqdm.set_lock(lock)
     with contextlib.ExitStack() as stack:
         if huge_pages:
             stack.enter_context(huge_pages_for_workers())
-        pool = stack.enter_context(ProcessPoolExecutor(n, mp_context=get_context("spawn"),
-                                                       initializer=die_with_parent))
+        pool = stack.enter_context(ProcessPoolExecutor(n, mp_context=context, initializer=start_worker,
+                                                       initargs=(lock,)))
         return list(pool.map(fn, jobs, positions))
+
+
+def start_worker(lock: Any) -> None:
+    """A worker's start: the stage's progress-bar lock, and death with the stage (:func:`die_with_parent`)."""
+    from tqdm.auto import tqdm
+
+    tqdm.set_lock(lock)
+    die_with_parent()
 
 
 PR_SET_PDEATHSIG = 1

@@ -89,7 +89,7 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     sums: dict[str, torch.Tensor] = {}
     history: dict[str, list[np.ndarray]] = {}
     logged: list[int] = []
-    bar = tqdm(range(job.train.iterations), desc=f"train {job.env_name}/{job.method} [{n} members]",
+    bar = tqdm(range(job.train.iterations), desc=f"train {job.env_name}/{job.method} [worker {position + 1}: {n} members]",
                disable=not job.progress, position=position, mininterval=2.0)
     for it in bar:
         metrics = method.train_step(sampler.sample(), it)
