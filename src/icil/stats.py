@@ -1,4 +1,5 @@
-"""Percentile-bootstrap intervals of the mean and grouped summaries of evaluation outputs."""
+"""Percentile-bootstrap intervals of the mean (``scipy.stats.bootstrap``) and grouped summaries of
+evaluation outputs."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import math
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 N_BOOT = 10_000
 CONFIDENCE = 0.95
@@ -16,7 +18,8 @@ SUMMARY_COLUMNS = ["mean", "lo", "hi", "n", "n_failed"]
 def bootstrap_ci(
     values: np.ndarray, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
 ) -> tuple[float, float, float]:
-    """Return (mean, lo, hi): the sample mean and its percentile-bootstrap interval.
+    """Return (mean, lo, hi): the sample mean and its percentile-bootstrap interval
+    (``scipy.stats.bootstrap``, ``method="percentile"``, ``n_boot`` resamples).
 
     Deterministic for a seed. One value gives the degenerate interval (v, v, v);
     no values give (nan, nan, nan).
@@ -31,11 +34,11 @@ def bootstrap_ci(
     mean = float(x.mean())
     if x.size == 1:
         return mean, mean, mean
-    rng = np.random.default_rng(seed)
-    boot_means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
-    tail = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(boot_means, [tail, 1.0 - tail])
-    return mean, float(lo), float(hi)
+    if np.all(x == x[0]):  # every resample has the same mean
+        return mean, mean, mean
+    res = stats.bootstrap((x,), np.mean, n_resamples=n_boot, confidence_level=confidence, method="percentile",
+                          vectorized=True, rng=np.random.default_rng(seed))
+    return mean, float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def summarise(

@@ -54,7 +54,10 @@ class OperatorsUnavailable(RuntimeError):
 
 
 def _extension_name() -> str:
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:12]
+    """The build's name: the capability, and a digest of the source, the flags and the source's path (two
+    clones sharing one virtual environment build once each instead of rebuilding over each other)."""
+    key = SOURCE.read_bytes() + " ".join(CFLAGS).encode() + str(SOURCE.resolve()).encode()
+    digest = hashlib.sha256(key).hexdigest()[:12]
     return f"icil_accel_{torch.backends.cpu.get_cpu_capability().lower()}_{digest}"
 
 
