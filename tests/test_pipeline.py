@@ -171,3 +171,21 @@ def test_a_bad_key_stops_the_stage_and_loses_no_output(repo: tuple[Path, str]) -
         assert check.returncode != 0 and "runtime" in check.stderr and "torch_thread" in check.stderr
     finally:
         params.write_text(good)
+
+
+def test_an_experiment_on_one_slice_shows_in_metrics_and_plots_diff(repo: tuple[Path, str], tmp_path: Path) -> None:
+    """`dvc exp run -S` of one slice re-runs that slice only; `dvc metrics diff` shows its slice metrics
+    change and `dvc plots diff` draws its curves and the figures' data for both revisions."""
+    root, _ = repo
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "-A"], root)
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "baseline", "--allow-empty"], root)
+    ran = ran_stages(dvc("exp", "run", "-S", "methods.bc_irm.irm.penalty_weight=1000", "train@cartpole-bc_irm",
+                         "evaluate@cartpole-bc_irm", cwd=root))
+    assert ran == {"train@cartpole-bc_irm", "evaluate@cartpole-bc_irm"}
+    metrics = dvc("metrics", "diff", cwd=root)
+    assert "metrics/cartpole/bc_irm.json" in metrics and "test_return" in metrics
+    page = tmp_path / "plots"
+    dvc("plots", "diff", "-o", str(page), cwd=root)
+    html = (page / "index.html").read_text()
+    assert "results/curves/cartpole/bc_irm.csv" in html and "reports/plots/figure3.csv" in html
+    assert "workspace" in html and "HEAD" in html

@@ -71,13 +71,15 @@ VALUE = "scaled_return"
 SPLIT_LINESTYLES = {"test": "-", "train": "--"}
 
 
-def method_label(method: str) -> str:
-    """Display name of a method; ``<base>_no_<term>`` ablations read "<Base> w/o L_<term>"."""
+def method_label(method: str, math: bool = False) -> str:
+    """Display name of a method; ``<base>_no_<term>`` ablations read "<Base> w/o L_<term>", with the loss
+    term as math (matplotlib's mathtext, :math:`\\mathcal{L}_{term}`) when ``math``."""
     if method in METHOD_LABELS:
         return METHOD_LABELS[method]
     base, sep, term = method.partition("_no_")
     if sep and base in METHOD_LABELS:
-        return f"{METHOD_LABELS[base]} w/o L_{term}"
+        loss = rf"$\mathcal{{L}}_{{\mathrm{{{term}}}}}$" if math else f"L_{term}"
+        return f"{METHOD_LABELS[base]} w/o {loss}"
     return method
 
 
@@ -139,21 +141,30 @@ def _png_figure(
         yield fig, axes[0]
 
 
+REFERENCE_LEVELS = ((1.0, "demonstrator (1)", "--"), (0.0, "random policy (0)", ":"))
+
+
 def reference_lines(ax: Axes) -> None:
-    """Dashed lines at the demonstrator (1) and random (0) levels, labelled in place; call after the data."""
-    for level, text in ((1.0, "demonstrator"), (0.0, "random")):
-        ax.axhline(level, color="0.4", linestyle="--", linewidth=0.9, zorder=1)
-        ax.text(0.01, level, text, transform=ax.get_yaxis_transform(), color="0.4", fontsize="x-small",
-                ha="left", va="bottom")
+    """Grey lines at the demonstrator (1, dashed) and random (0, dotted) levels, named in the legend
+    (a label on the axes would sit on the curves that reach them); call after the data."""
+    for level, text, style in REFERENCE_LEVELS:
+        ax.axhline(level, color="0.45", linestyle=style, linewidth=0.9, zorder=1, label=text)
     lo, hi = ax.get_ylim()
     ax.set_ylim(min(lo, -0.08), max(hi, 1.08))
+
+
+def band_caption(fig: Figure, summary: pd.DataFrame, confidence: float) -> None:
+    """The line under a figure that says what its bands are."""
+    n = int(summary["n"].max()) if len(summary) else 0
+    fig.text(0.5, -0.01, f"Lines: mean over members; bands: {confidence:.0%} percentile-bootstrap interval of the "
+             f"mean over the {n} repetitions of each point.", ha="center", va="top", fontsize="small", color="0.3")
 
 
 def draw_band(ax: Axes, summary: pd.DataFrame, method: str, linestyle: str = "-", x: str = "n_traj") -> None:
     """Mean line with markers and its bootstrap band, one point per value of ``x``."""
     s = summary.sort_values(x)
     colour, marker = method_style(method)
-    label = method_label(method)
+    label = method_label(method, math=True)
     ax.plot(s[x], s["mean"], color=colour, marker=marker, linestyle=linestyle, label=label)
     ax.fill_between(s[x], s["lo"], s["hi"], color=colour, alpha=0.2, linewidth=0)
 
@@ -192,6 +203,7 @@ def plot_scaled_return_vs_ntraj(
     envs = ordered(summary["env"], ENV_LABELS)
     methods = ordered(summary["method"], METHOD_LABELS)
     with _png_figure(path, len(envs), (4.0 * len(envs) + 1.6, 3.8)) as (fig, axes):
+        band_caption(fig, summary, confidence)
         for ax, env in zip(axes, envs):
             env_summary = summary[summary["env"] == env]
             for method in methods:
@@ -224,6 +236,7 @@ def plot_train_vs_test(
         raise ValueError(f"no rows for env {env!r} and methods {list(methods)}")
     summary = summarise(rows, ["method", "split", "n_traj"], VALUE, n_boot, confidence, seed)
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        band_caption(fig, summary, confidence)
         for method in dict.fromkeys(methods):
             for split, linestyle in SPLIT_LINESTYLES.items():
                 part = summary[(summary["method"] == method) & (summary["split"] == split)]
@@ -255,6 +268,7 @@ def plot_ablation(
         raise ValueError(f"no test rows for env {env!r} and methods {list(methods)}")
     summary = summarise(rows, ["method", "n_traj"], VALUE, n_boot, confidence, seed)
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        band_caption(fig, summary, confidence)
         for method in dict.fromkeys(methods):
             part = summary[summary["method"] == method]
             if not part.empty:
@@ -278,6 +292,7 @@ def plot_noise_size(
     envs = sorted(rows["env"].unique())
     n_traj = sorted(rows["n_traj"].unique())
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        band_caption(fig, summary, confidence)
         for method in ordered(summary["method"], METHOD_LABELS):
             draw_band(ax, summary[summary["method"] == method], method, x="n_noise")
         _finish_panel(fig, ax, f"{', '.join(env_label(e) for e in envs)}: N_traj = {', '.join(map(str, n_traj))}",

@@ -60,6 +60,7 @@ def plot_study(df: pd.DataFrame, path: str | os.PathLike, setups: list[str], boo
     envs = figures.ordered(summary["env"], figures.ENV_LABELS)
     rows = [(env, split) for env in envs for split in ("test", "gap")]
     with figures.png_grid(path, len(rows), len(setups), (3.1 * len(setups) + 1.6, 2.6 * len(rows))) as (fig, axes):
+        figures.band_caption(fig, summary, boot.confidence)
         for r, (env, split) in enumerate(rows):
             for c, setup in enumerate(setups):
                 ax = axes[r][c]
