@@ -30,6 +30,7 @@ UI_HOST ?= 127.0.0.1
 UI_PORT ?= 5000
 
 ui: install  # make ui UI_PORT=5001 (UI_HOST=0.0.0.0 to serve beyond this machine)
+	@echo "MLflow: http://$(UI_HOST):$(UI_PORT)/#/experiments?workflowType=machine_learning"
 	mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host $(UI_HOST) --port $(UI_PORT)
 
 bench: install

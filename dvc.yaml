@@ -1048,8 +1048,7 @@ plots:
       y: mean
       x_label: noise variables
       y_label: scaled test return
-  - results/curves:
-      title: training loss per N_traj (mean over repetitions)
+  - results/curves:               # one plot per slice, titled with its file (task/method)
       template: curves
       x: iteration
       y: loss
