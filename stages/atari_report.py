@@ -12,16 +12,6 @@ from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setu
 from icil.tracking import stage_run
 
 
-def table3_row(t3: dict, frame: tuple[int, ...]) -> dict:
-    """Table 3's row of an Atari task (its observation: the stacked frames the imitators see)."""
-    return {"env": t3["env"], "gym_id": t3["gym_id"], "obs_dim": "x".join(map(str, frame)),
-            "n_actions": task_info(t3["gym_id"]).n_actions, "expert_algo": t3["algo"].upper(),
-            "expert_mean": t3["expert"]["mean"], "expert_std": t3["expert"]["std"],
-            "untrained_net_mean": t3["untrained_network"]["mean"], "untrained_net_std": t3["untrained_network"]["std"],
-            "uniform_mean": t3["uniform"]["mean"], "uniform_std": t3["uniform"]["std"],
-            "paper_random": t3["paper_random"], "paper_expert": t3["paper_expert"]}
-
-
 def main() -> None:
     args = parse_args("The table and figure of an Atari task.", "env", "results", "out")
     params = setup(args.params, args.set, profile=args.profile)
@@ -40,7 +30,8 @@ def main() -> None:
             f"method, {params.train.iterations} iterations, {params.evaluate.test_episodes} test games per member). "
             f"Training environments' frames turned by {atari.train_angles} degrees, the test environment's by "
             f"{atari.test_angle}; the expert plays the unturned frames.\n\n"
-            "## Table 3 row\n\n" + figures.table3_markdown([table3_row(t3, frame)]) + "\n"
+            "## Table 3 row\n\n" + figures.table3_markdown([figures.table3_markdown_row(t3, "x".join(map(str, frame)),
+                                                                task_info(t3["gym_id"]).n_actions)]) + "\n"
             "## Scaled return in the test environment\n\n" + figures.summary_markdown(df, **boot) + "\n"
             f"![{label}]({figure.name})\n")
     atomic_write_text(out / f"{args.env}.md", text)

@@ -33,12 +33,7 @@ def table3_rows(folder: Path, envs: list[str]) -> list[dict]:
     for env in envs:
         t3 = read_json(folder / f"{env}.json", "Table 3 measurements")
         info = task_info(t3["gym_id"])
-        rows.append({"env": env, "gym_id": t3["gym_id"], "obs_dim": info.state_dim, "n_actions": info.n_actions,
-                     "expert_algo": t3["algo"].upper(), "expert_mean": t3["expert"]["mean"],
-                     "expert_std": t3["expert"]["std"], "untrained_net_mean": t3["untrained_network"]["mean"],
-                     "untrained_net_std": t3["untrained_network"]["std"], "uniform_mean": t3["uniform"]["mean"],
-                     "uniform_std": t3["uniform"]["std"], "paper_random": t3["paper_random"],
-                     "paper_expert": t3["paper_expert"]})
+        rows.append(figures.table3_markdown_row(t3, info.state_dim, info.n_actions))
     return rows
 
 

@@ -360,6 +360,16 @@ TABLE3_HEADER = [
 ]
 
 
+def table3_markdown_row(t3: dict, obs: int | str, n_actions: int) -> dict:
+    """One row of :func:`table3_markdown` from a task's Table 3 file (``results/.../table3.json``);
+    ``obs`` is its observation's size (or shape, for frames)."""
+    return {"env": t3["env"], "gym_id": t3["gym_id"], "obs_dim": obs, "n_actions": n_actions,
+            "expert_algo": t3["algo"].upper(), "expert_mean": t3["expert"]["mean"], "expert_std": t3["expert"]["std"],
+            "untrained_net_mean": t3["untrained_network"]["mean"], "untrained_net_std": t3["untrained_network"]["std"],
+            "uniform_mean": t3["uniform"]["mean"], "uniform_std": t3["uniform"]["std"],
+            "paper_random": t3["paper_random"], "paper_expert": t3["paper_expert"]}
+
+
 def table3_markdown(rows: list[dict]) -> str:
     """Table 3 (environment details): ours next to the paper's random and demonstrator returns."""
     body = [
