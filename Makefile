@@ -23,8 +23,8 @@ repro: install
 	python -m icil.params params.yaml
 	dvc repro
 
-test: install
-	pytest
+test: install  # the end-to-end module on one worker, every other file on the rest
+	pytest -n auto --dist loadfile
 
 UI_HOST ?= 127.0.0.1
 UI_PORT ?= 5000

@@ -16,6 +16,12 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
+LONGEST_FIRST = ("test_pipeline.py",)  # with `pytest -n`, the end-to-end module runs beside the rest, not after
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The longest module first (a stable sort), so that xdist's first worker starts on it."""
+    items.sort(key=lambda item: item.path.name not in LONGEST_FIRST)
 
 
 @pytest.fixture(scope="session")
