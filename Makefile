@@ -14,7 +14,7 @@ export PYGAME_HIDE_SUPPORT_PROMPT := 1
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet torch==2.13.0 -c constraints.txt
-	$(VENV)/bin/pip install --quiet -c constraints.txt -e '.[test]'
+	$(VENV)/bin/pip install --quiet -c constraints.txt -e '.[test,cluster]'
 	touch $@
 
 install: $(VENV)/.installed

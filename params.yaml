@@ -104,7 +104,8 @@ train:                      # appendix E.2, shared by every method
   learning_rate: 0.001
   network: {hidden: [64, 64], activation: elu}   # every network of every method, unless methods.<m>.networks names its role
   log_every: 100
-  on_nonfinite: error       # or mark_failed
+  on_nonfinite: error       # or mark_failed: what a member with a non-finite or diverging loss does
+  divergence_factor: 1.0e+6 # diverging: a logged window's mean |loss| over this times the first window's; 0 = off
 
 ebm:                        # stage `ebm`: energy model of the expert observations (appendix B)
   network: {hidden: [64, 64], activation: relu}
@@ -120,6 +121,7 @@ ebm:                        # stage `ebm`: energy model of the expert observatio
   grad_clip: 0.1            # per-member gradient-norm clip, as in the released code
   scaling: standardise      # member's data statistics, so U(-1, 1) starts cover the data; or none
   released_langevin_ascent: false   # released code: Langevin goes up the energy
+  divergence_factor: 1.0e+6 # diverging: energies' magnitude over this times the first iteration's; 0 = off
 
 ebm_mimic:                  # the same for MIMIC-III (appendix B): K = 50, N = 128, lr 5e-4
   langevin_steps: 50
@@ -245,6 +247,9 @@ runtime:
   device: auto             # auto (CUDA when present) | cpu | cuda
   operators: auto          # our CPU operators where they build and pass a self-check | ours | torch
   progress: true
+  executor: local          # local worker processes | ray (member groups as Ray tasks: docs/cluster.md)
+  ray_address: auto        # host:port of the Ray head | ray://host:10001 | auto | local (a private instance)
+  ray_retries: 2           # reruns of a member group whose Ray worker died
 
 tracking:
   enabled: true

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from icil.config import EBMConfig, TrainConfig
+from icil.config import EBMConfig, RuntimeConfig, TrainConfig
 from icil.data.demos import Demonstrations
 from icil.ebm import EnergyModel, save_energy
 from icil.envs.registry import task_info
@@ -212,8 +212,8 @@ def _bench_icil(demos_path: Path, energy_path: Path, task: TaskSpec, members: li
                              task.n_actions, iterations)
     job = _job("icil", demos_path, energy_path, task, members, iterations)
     one = dataclasses.replace(job, train=dataclasses.replace(job.train, iterations=1))
-    setup = _seconds(lambda: train_parallel(one, workers))
-    full = _seconds(lambda: train_parallel(job, workers))
+    setup = _seconds(lambda: train_parallel(one, RuntimeConfig(workers=workers)))
+    full = _seconds(lambda: train_parallel(job, RuntimeConfig(workers=workers)))
     loop = max(full - setup, 1e-9) * iterations / (iterations - 1)
     rate = len(members) * iterations / loop
     flops = _icil_flops_per_member_iteration(job)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from icil.cluster import ClusterError
 from icil.config import ConfigError
 from icil.data.pooled import pooled_observations
 from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
@@ -33,9 +34,8 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm": cfg, "n_members": len(members)}))
         try:
-            fit = fit_parallel(pool, cfg, [m.seed for m in members], params.runtime.n_workers(),
-                               params.runtime.progress, args.env, params.runtime.device, encoder)
-        except (NonFiniteEnergyError, ConfigError) as err:
+            fit = fit_parallel(pool, cfg, [m.seed for m in members], params.runtime, args.env, encoder)
+        except (NonFiniteEnergyError, ConfigError, ClusterError) as err:
             raise SystemExit(f"error: {err}") from None
         history, diag = fit.history, fit.diagnostics
         summary = {k: float(np.mean(v)) for k, v in diag.items()}

@@ -9,16 +9,19 @@ import pandas as pd
 
 from icil.envs import spurious
 from icil.evaluation import EvalEnv, EvalJob, run_eval_job, scaled_return
-from icil.parallel import map_in_processes
+from icil.parallel import map_jobs
 from icil.seeding import derive_seed, episode_seeds, held_out_env_seed
+from icil.cluster import ClusterError
 from icil.stage import (
     atomic_write_text,
+    check_members_trained,
     expert_files,
     parse_args,
     provenance_columns,
     read_json,
     repo_root,
     setup,
+    stage_name,
     write_json,
 )
 from icil.tracking import ChildRun, Link, file_digest, flatten, stage_run
@@ -81,6 +84,8 @@ def main() -> None:
     train_episodes = params.evaluate.train_episodes if args.env in params.evaluate.train_split_envs else 0
     splits = {"test": params.evaluate.test_episodes, "train": train_episodes}
     ok = [i for i, failed in enumerate(ckpt.failed) if not failed]
+    stage = stage_name(f"evaluate@{args.env}-{args.method}")
+    check_members_trained(stage, ckpt.members, ckpt.failed, [-1] * len(ckpt.members))
     jobs, keys = [], []
     for split, episodes in splits.items():
         if episodes == 0:
@@ -112,9 +117,19 @@ def main() -> None:
         tracker.log_params({"test_episodes": splits["test"], "train_episodes": splits["train"],
                             "random_baseline": params.experts.random_baseline, "random_return": random_ret,
                             "expert_return": expert_ret, **flatten({"spurious": spec})})
-        results = map_in_processes(run_eval_job, jobs, params.runtime.n_workers())
+        try:
+            results = map_jobs(run_eval_job, jobs, params.runtime, f"evaluate {args.env}/{args.method}",
+                               workers=params.runtime.n_workers())
+        except ClusterError as err:
+            raise SystemExit(f"error: stage {stage}: {err}") from None
         table = results_table(args.env, args.method, ckpt, keys, results, splits, spec.n_noise, random_ret,
                               expert_ret).assign(**provenance_columns(params))
+        broken = table[~table.failed & ~np.isfinite(table[["mean_return", "action_match"]]).all(axis=1)]
+        if len(broken):
+            r = broken.iloc[0]
+            raise SystemExit(f"error: stage {stage}: member n{r.n_traj}-r{r.repetition} has a non-finite "
+                             f"{'return' if not np.isfinite(r.mean_return) else 'action match'} in the {r.split} "
+                             "environments (its policy acts on non-finite observations or scores)")
         out = Path(args.out)
         atomic_write_text(out, table.to_csv(index=False))
         if args.metrics:

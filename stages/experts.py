@@ -10,7 +10,7 @@ from pathlib import Path
 from icil.params import Params
 from stable_baselines3 import PPO
 
-from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, save_model, train_expert
+from icil.experts import MODEL_FILE, VECNORMALIZE_FILE, ExpertPolicy, safe_custom_objects, save_model, train_expert
 from icil.stage import atomic_dir, parse_args, repo_root, setup, write_json
 from icil.table3 import atari_table3_row, table3_row
 from icil.tracking import Tracker, flatten, stage_run
@@ -20,6 +20,7 @@ def main() -> None:
     args = parse_args("Train or load the expert of one task and measure Table 3.", "env", "out", "table3")
     params = setup(args.params, args.set, profile=args.profile)
     gym_id = params.env(args.env).gym_id
+    check_pretrained(params, args.env)
     out = Path(args.out)
     with stage_run(params.tracking.enabled, repo_root(), "experts", f"experts@{args.env}",
                    {"env": args.env}, params.tracking.experiment_prefix) as tracker:
@@ -27,6 +28,23 @@ def main() -> None:
             table3 = measure(args.env, gym_id, params, tmp, tracker)
         write_json(Path(args.table3), table3)
         tracker.log_artifact(Path(args.table3))
+
+
+def check_pretrained(params: Params, env: str) -> None:
+    """A pinned expert's files exist and its training record reads, before any work; else exit naming the key."""
+    agent = params.experts.agents[env]
+    for key in ("pretrained", "pretrained_vecnormalize"):
+        value = getattr(agent, key)
+        if value and not Path(value).is_file():
+            raise SystemExit(f"error: params.yaml key 'experts.agents.{env}.{key}': no such file {value} "
+                             f"(relative to {Path.cwd()})")
+    record = Path(agent.pretrained).with_name("training.json") if agent.pretrained else None
+    if record is not None and record.exists():
+        try:
+            json.loads(record.read_text())["training"]
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise SystemExit(f"error: {record} (the training record of experts.agents.{env}.pretrained) is not "
+                             f"a JSON object with a 'training' entry ({type(err).__name__}: {err})") from None
 
 
 def measure(env: str, gym_id: str, params: Params, tmp: Path, tracker: Tracker) -> dict:
@@ -78,7 +96,9 @@ def train_atari(gym_id: str, agent, seed: int, tmp: Path) -> dict:
     from icil.atari_expert import CHECKPOINT, AtariExpertRun, train
 
     progress = train(AtariExpertRun(gym_id, tmp / "training", agent.max_timesteps, seed=seed))
-    save_model(PPO.load(str(tmp / "training" / CHECKPOINT), device="cpu"), tmp / MODEL_FILE)
+    checkpoint = tmp / "training" / CHECKPOINT
+    save_model(PPO.load(str(checkpoint), device="cpu", custom_objects=safe_custom_objects(checkpoint, PPO)),
+               tmp / MODEL_FILE)
     shutil.rmtree(tmp / "training")
     return {"timesteps": progress["history"][-1]["timesteps"], "algo": "ppo (RL Zoo atari)",
             "train_return_last100": progress["history"][-1]["train_return_last100"]}

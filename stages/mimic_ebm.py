@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from icil.cluster import ClusterError
 from icil.data.pooled import PooledVectors
 from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
 from icil.mimic.experiment import ENV, members, pooled_rows
@@ -29,9 +30,8 @@ def main() -> None:
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"ebm_mimic": cfg, "n_members": len(group)}))
         try:
-            fit = fit_parallel(PooledVectors(data, counts), cfg, [m.seed for m in group], params.runtime.n_workers(),
-                               params.runtime.progress, ENV, params.runtime.device)
-        except NonFiniteEnergyError as err:
+            fit = fit_parallel(PooledVectors(data, counts), cfg, [m.seed for m in group], params.runtime, ENV)
+        except (NonFiniteEnergyError, ClusterError) as err:
             raise SystemExit(f"error: {err}") from None
         summary = {k: float(np.mean(v)) for k, v in fit.diagnostics.items()}
         with atomic_dir(Path(args.out)) as tmp:

@@ -9,7 +9,7 @@ import pandas as pd
 
 from icil.data import demos as demo_io
 from icil.mimic.experiment import ENV, METRICS, member_probabilities, test_metrics
-from icil.stage import atomic_write_text, parse_args, repo_root, setup
+from icil.stage import atomic_write_text, check_members_trained, parse_args, repo_root, setup, stage_name
 from icil.tracking import ChildRun, stage_run
 from icil.training import load_checkpoint, load_method, select_state
 
@@ -26,11 +26,16 @@ def main() -> None:
     if ckpt.method != args.method or ckpt.env != ENV:
         raise SystemExit(f"error: {args.model} holds {ckpt.env}/{ckpt.method}, not {ENV}/{args.method}")
     ok = [i for i, failed in enumerate(ckpt.failed) if not failed]
+    stage = stage_name(f"mimic_evaluate@{args.method}")
+    check_members_trained(stage, ckpt.members, ckpt.failed, [-1] * len(ckpt.members))
     rows = []
-    if ok:
-        method = load_method(params.method_kind(args.method), params.method(args.method), ckpt.task,
-                             params.mimic_train, [ckpt.members[i] for i in ok], select_state(ckpt.state_dict, ok))
-        probs = member_probabilities(method, test.observations)
+    method = load_method(params.method_kind(args.method), params.method(args.method), ckpt.task,
+                         params.mimic_train, [ckpt.members[i] for i in ok], select_state(ckpt.state_dict, ok))
+    probs = member_probabilities(method, test.observations)
+    if not np.isfinite(probs).all():
+        bad = ckpt.members[ok[int(np.flatnonzero(~np.isfinite(probs).reshape(len(ok), -1).all(1))[0])]]
+        raise SystemExit(f"error: stage {stage}: member r{bad.repetition} gives non-finite action probabilities on "
+                         f"{args.test}")
     dataset = "synthetic" if test.meta["synthetic"] else "mimic-iii-v1.4"
     for i, m in enumerate(ckpt.members):
         scores = (test_metrics(test.actions, probs[ok.index(i)], params.mimic.evaluate.average_precision)

@@ -16,9 +16,20 @@ from icil.methods.base import TaskSpec
 from icil.model_artifact import CONFIG, model_config
 from icil.results import curves_table
 from icil.seeding import member_seed
-from icil.stage import atomic_dir, atomic_write_text, parse_args, provenance_columns, repo_root, setup, write_json
+from icil.cluster import ClusterError
+from icil.stage import (
+    atomic_dir,
+    atomic_write_text,
+    check_members_trained,
+    parse_args,
+    provenance_columns,
+    repo_root,
+    setup,
+    stage_name,
+    write_json,
+)
 from icil.tracking import ChildRun, file_digest, flatten, stage_run
-from icil.training import Member, TrainJob, save_checkpoint, train_parallel
+from icil.training import Member, NonFiniteLossError, TrainJob, save_checkpoint, train_parallel
 
 
 def main() -> None:
@@ -44,7 +55,12 @@ def main() -> None:
     with stage_run(params.tracking.enabled, repo_root(), "train", f"train@{args.env}-{args.method}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"train": params.train, "method": method_cfg, "n_members": len(members)}))
-        result = train_parallel(job, params.runtime.n_workers())
+        stage = stage_name(f"train@{args.env}-{args.method}")
+        try:
+            result = train_parallel(job, params.runtime)
+        except (NonFiniteLossError, ClusterError) as err:
+            raise SystemExit(f"error: stage {stage}: {err}") from None
+        check_members_trained(stage, members, result.failed, result.failed_at)
         table = pd.DataFrame({
             "env": args.env, "method": args.method,
             "n_traj": [m.n_traj for m in members], "repetition": [m.repetition for m in members],

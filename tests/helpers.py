@@ -7,10 +7,12 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from icil.config import SpuriousConfig
+from icil.config import SpuriousConfig, TrainConfig
 from icil.data import demos as demo_io
 from icil.envs import spurious
-from icil.training import Member
+from icil.methods.base import TaskSpec
+from icil.methods.bc import BCConfig
+from icil.training import Member, TrainJob
 
 TEST_MEMBERS = [Member(1, 0, 11), Member(3, 0, 12), Member(2, 1, 13), Member(3, 1, 14),
                 Member(1, 0, 21), Member(2, 0, 22), Member(3, 1, 23)]
@@ -51,3 +53,40 @@ def scripted_cartpole_demos(path: Path, episodes_per_env: int = 6, max_steps: in
     demos = demo_io.Demonstrations(meta={"env": "cartpole", "gym_id": "CartPole-v1"}, **arrays)
     demo_io.save(demos, path)
     return demos
+
+
+def bc_job(demos_path: Path, members: list[Member], **train) -> TrainJob:
+    """A small BC training job of ``members`` on a demonstration file (TrainConfig overrides in ``train``)."""
+    demos = demo_io.load(demos_path)
+    cfg = TrainConfig(**{"iterations": 40, "log_every": 10, **train})
+    return TrainJob("bc", BCConfig(), TaskSpec(demos.obs_dim, 2, demos.n_envs), cfg, demos_path, members,
+                    pool_stride=3, env_name="cartpole", progress=False)
+
+
+class Payload:
+    """Unpickling this runs ``touch <marker>``."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def crafted_zip(src: Path, dest: Path, key: str, payload: object) -> None:
+    """A copy of the SB3 zip ``src`` whose ``data`` entry ``key`` holds ``payload``, pickled."""
+    import base64
+    import json
+    import pickle
+    import zipfile
+
+    with zipfile.ZipFile(src) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    data[key] = {":type:": "x", ":serialized:": base64.b64encode(pickle.dumps(payload)).decode()}
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(dest, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)

@@ -124,7 +124,7 @@ def test_a_failed_build_falls_back_with_one_warning(tmp_path: Path, monkeypatch:
     """The operators' source does not compile: auto warns once and training runs on torch's operators;
     ours refuses, naming the key."""
     from helpers import TEST_MEMBERS
-    from test_training import bc_job
+    from helpers import bc_job
 
     from icil.training import train_members
 
@@ -188,12 +188,27 @@ def test_one_training_step_agrees_across_operators(ours, name: str) -> None:
         assert float((value - grads_torch[key]).abs().max()) <= 1e-4 * max(1e-2, float(grads_torch[key].abs().max())), key
 
 
-def test_a_stale_build_lock_is_cleared(tmp_path: Path) -> None:
-    """A killed build leaves torch's lock file; an old one is removed (with a warning) instead of waited on."""
-    lock = tmp_path / "lock"
-    lock.write_text("")
-    old = __import__("time").time() - accel.STALE_LOCK_SECONDS - 5
-    os.utime(lock, (old, old))
-    with pytest.warns(UserWarning, match="stale build lock"):
-        accel._clear_stale_lock(lock)
-    assert not lock.exists()
+def test_a_stale_build_lock_is_cleared_at_once(tmp_path: Path) -> None:
+    """A killed build leaves torch's lock file: the next build removes it (with a warning) instead of
+    waiting on it, however fresh it is; a live build holds our flock, and the next one waits for it."""
+    import fcntl
+    import threading
+    import time
+
+    (tmp_path / "lock").write_text("")
+    with pytest.warns(UserWarning, match="stale build lock"), accel.build_guard(tmp_path):
+        assert not (tmp_path / "lock").exists()
+    entered = threading.Event()
+
+    def build() -> None:
+        with accel.build_guard(tmp_path):
+            entered.set()
+
+    with open(tmp_path / "icil.flock", "w") as live:
+        fcntl.flock(live, fcntl.LOCK_EX)  # a build in progress
+        waiter = threading.Thread(target=build)
+        waiter.start()
+        time.sleep(0.5)
+        assert not entered.is_set()
+    waiter.join(timeout=10)
+    assert entered.is_set()

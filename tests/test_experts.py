@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import Payload, crafted_zip
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -187,35 +188,6 @@ def test_experts_stage_outputs_are_byte_identical(tmp_path: Path) -> None:
     assert pinned["model.zip"] == hashlib.sha256((REPO / "experts/cartpole/model.zip").read_bytes()).hexdigest()
 
 
-class _Payload:
-    """Unpickling this runs ``touch <marker>``."""
-
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        import os
-
-        return (os.system, (f"touch {self.marker}",))
-
-
-def _crafted_zip(src: Path, dest: Path, key: str, payload: object) -> None:
-    """A copy of the SB3 zip ``src`` whose ``data`` entry ``key`` holds ``payload``, pickled."""
-    import base64
-    import json
-    import pickle
-    import zipfile
-
-    with zipfile.ZipFile(src) as archive:
-        entries = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(entries["data"])
-    data[key] = {":type:": "x", ":serialized:": base64.b64encode(pickle.dumps(payload)).decode()}
-    entries["data"] = json.dumps(data).encode()
-    with zipfile.ZipFile(dest, "w") as archive:
-        for name, content in entries.items():
-            archive.writestr(name, content)
-
-
 @pytest.mark.parametrize("key", ["lr_schedule", "observation_space", "policy_kwargs", "some_new_entry"])
 def test_a_crafted_expert_runs_no_code(tmp_path: Path, key: str) -> None:
     """A payload in a model's data (where SB3's own loader would unpickle it) never runs: training-only
@@ -224,7 +196,7 @@ def test_a_crafted_expert_runs_no_code(tmp_path: Path, key: str) -> None:
 
     marker = tmp_path / "payload-ran"
     crafted = tmp_path / "model.zip"
-    _crafted_zip(REPO / "experts/cartpole/model.zip", crafted, key, _Payload(marker))
+    crafted_zip(REPO / "experts/cartpole/model.zip", crafted, key, Payload(marker))
     try:
         ExpertPolicy.load(crafted)
     except ValueError as err:
@@ -239,7 +211,7 @@ def test_a_crafted_vecnormalize_runs_no_code(tmp_path: Path) -> None:
 
     marker = tmp_path / "payload-ran"
     crafted = tmp_path / "vecnormalize.pkl"
-    crafted.write_bytes(pickle.dumps(_Payload(marker)))
+    crafted.write_bytes(pickle.dumps(Payload(marker)))
     with pytest.raises(ValueError, match="vecnormalize.pkl"):
         ExpertPolicy.load(REPO / "experts/acrobot/model.zip", crafted)
     assert not marker.exists()

@@ -81,14 +81,14 @@ def test_unreadable_file_is_named_before_any_event_is_read(folder: Path, monkeyp
     assert streamed == []
 
 
-def test_truncated_file_is_named(folder: Path, tmp_path: Path) -> None:
+def test_truncated_file_is_named_before_it_is_streamed(folder: Path, tmp_path: Path) -> None:
     path = folder / "CHARTEVENTS.csv"
     data = gzip.compress(path.read_bytes())
     path.unlink()
     (folder / "CHARTEVENTS.csv.gz").write_bytes(data[: len(data) // 2])
     proc = run_extract(folder, tmp_path / "out")
     assert proc.returncode != 0
-    assert f"cannot read MIMIC-III file {folder / 'CHARTEVENTS.csv.gz'}" in proc.stderr
+    assert f"MIMIC-III file {folder / 'CHARTEVENTS.csv.gz'} is corrupt or truncated" in proc.stderr
     assert not (tmp_path / "out").exists()
 
 

@@ -3,9 +3,11 @@ with real SB3 experts, real DVC and a real MLflow store; then a no-op repro and 
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -189,3 +191,35 @@ def test_an_experiment_on_one_slice_shows_in_metrics_and_plots_diff(repo: tuple[
     html = (page / "index.html").read_text()
     assert "results/curves/cartpole/bc_irm.csv" in html and "reports/plots/figure3.csv" in html
     assert "workspace" in html and "HEAD" in html
+
+
+def test_queued_experiments_run_side_by_side(repo: tuple[Path, str]) -> None:
+    """A sweep as README documents it: two values of one key queued with `dvc exp run --queue -S`,
+    run by `dvc queue start --jobs 2`; each experiment re-runs its slice only, and their metrics differ."""
+    root, _ = repo
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "-A"], root)
+    run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "sweep base", "--allow-empty"], root)
+    for weight in (5, 500):
+        dvc("exp", "run", "--queue", "-n", f"irm-{weight}", "-S", f"methods.bc_irm.irm.penalty_weight={weight}",
+            "evaluate@cartpole-bc_irm", cwd=root)
+    try:
+        dvc("queue", "start", "--jobs", "2", cwd=root)
+        deadline = time.monotonic() + 900
+        while re.search(r"\b(Queued|Running)\b", dvc("queue", "status", cwd=root)):
+            assert time.monotonic() < deadline, dvc("queue", "status", cwd=root)
+            time.sleep(5)
+    finally:
+        dvc("queue", "stop", "--kill", cwd=root)
+    status = dvc("queue", "status", cwd=root)
+    assert len(re.findall(r"irm-(?:5|500)\s.*Success", status)) == 2, status
+    shown = json.loads(dvc("exp", "show", "--json", cwd=root))
+    metrics = {}
+    for commit in shown:
+        for exp in commit.get("experiments") or []:
+            for rev in exp.get("revs", []):
+                if rev.get("name") in ("irm-5", "irm-500"):
+                    data = rev["data"]["metrics"]["metrics/cartpole/bc_irm.json"]["data"]
+                    metrics[rev["name"]] = data["test_return"]
+                    log = Path(exp["executor"]["local"]["log"]).read_text()
+                    assert ran_stages(log) == {"train@cartpole-bc_irm", "evaluate@cartpole-bc_irm"}, log[-2000:]
+    assert set(metrics) == {"irm-5", "irm-500"} and metrics["irm-5"] != metrics["irm-500"], metrics

@@ -7,12 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import TEST_MEMBERS
+from helpers import TEST_MEMBERS, bc_job
 
-from icil.config import TrainConfig, parse_section
+from icil.config import RuntimeConfig, TrainConfig, parse_section
 from icil.data import demos as demo_io
-from icil.methods.base import TaskSpec
-from icil.methods.bc import BCConfig
 from icil.methods.registry import method_schema, registered_methods
 from icil.parallel import member_groups
 from icil.training import (
@@ -29,13 +27,6 @@ from icil.training import (
 )
 
 MEMBERS = TEST_MEMBERS[4:]
-
-
-def bc_job(demos_path: Path, members: list[Member], **train) -> TrainJob:
-    demos = demo_io.load(demos_path)
-    cfg = TrainConfig(**{"iterations": 40, "log_every": 10, **train})
-    return TrainJob("bc", BCConfig(), TaskSpec(demos.obs_dim, 2, demos.n_envs), cfg, demos_path, members,
-                    pool_stride=3, env_name="cartpole", progress=False)
 
 
 def test_repetitions_use_disjoint_trajectories(cartpole_demos: Path) -> None:
@@ -113,11 +104,12 @@ def test_worker_split_does_not_change_results(name: str, cartpole_demos: Path, c
     job = TrainJob(**{**base.__dict__, "method": name, "method_config": config, "energy_path": cartpole_energy,
                       "train": TrainConfig(iterations=20, log_every=10)})
     single = train_members(job)
-    split = train_parallel(job, workers=2)
+    split = train_parallel(job, RuntimeConfig(workers=2))
     assert [m.seed for m in split.members] == [m.seed for m in members]
     for key, value in single.state_dict.items():
         assert torch.equal(value, split.state_dict[key]), key
     assert all(np.array_equal(single.history[k], split.history[k]) for k in single.history)
+    assert all(np.array_equal(single.diagnostics[k], split.diagnostics[k]) for k in single.diagnostics)
 
 
 def test_split_members_keeps_order() -> None:
@@ -173,7 +165,8 @@ def test_workers_die_with_their_stage(tmp_path: Path) -> None:
         "import os, sys, time\n"
         "from icil.parallel import map_in_processes\n"
         "def work(job, position):\n"
-        "    print(os.getpid(), flush=True)\n"
+        "    sys.stdout.write(f'{os.getpid()}\\n')  # one write: two workers' lines never interleave\n"
+        "    sys.stdout.flush()\n"
         "    time.sleep(600)\n"
         "if __name__ == '__main__':\n"
         "    map_in_processes(work, [0, 1])\n")

@@ -87,6 +87,8 @@ def train(run: AtariExpertRun) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from icil.experts import quiet_logger, safe_custom_objects
+
     torch.set_num_threads(1)
     run.out.mkdir(parents=True, exist_ok=True)
     env = make_env(run.env_id, run.n_envs, run.seed)
@@ -97,11 +99,15 @@ def train(run: AtariExpertRun) -> dict:
     lr = BudgetSchedule(ZOO_ATARI_PPO["learning_rate"], run.total_timesteps)
     clip = BudgetSchedule(ZOO_ATARI_PPO["clip_range"], run.total_timesteps)
     if checkpoint.exists():
-        model = PPO.load(str(checkpoint), env=env, device="cpu", learning_rate=lr, clip_range=clip)
+        # a resumed checkpoint runs no code it carries
+
+        model = PPO.load(str(checkpoint), env=env, device="cpu", learning_rate=lr, clip_range=clip,
+                         custom_objects=safe_custom_objects(checkpoint, PPO))
     else:
         model = PPO("CnnPolicy", env, seed=run.seed, device="cpu", verbose=0,
                     **{**ZOO_ATARI_PPO, "learning_rate": lr, "clip_range": clip})
     lr.model = clip.model = model
+    model.set_logger(quiet_logger())
     started = time.perf_counter()
     wall_before = progress["wall_seconds"]
 

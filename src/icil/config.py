@@ -121,6 +121,10 @@ class EnvConfig:
     atari: Optional[AtariConfig] = None
 
 
+FACTOR_BOUND = 1000.0
+"""Largest magnitude of a spurious factor: the states' scale is O(1-10), so larger factors only drown them."""
+
+
 @dataclass
 class SpuriousConfig:
     """Appendix E.1: spurious noise variables appended to the state.
@@ -130,9 +134,10 @@ class SpuriousConfig:
 
     n_noise: int = bounded(3, ge=0, doc="number of noise variables (Figure 7: 3, 6, 9, 12)")
     source_dims: int = bounded(3, ge=1, doc="the last k state variables the noise variables copy")
-    train_factors: list[float] = bounded([1.0, 2.0], doc="multiplicative factor of each training environment")
-    test_factor_low: float = -1.0
-    test_factor_high: float = 1.0
+    train_factors: list[float] = bounded([1.0, 2.0], ge=-FACTOR_BOUND, le=FACTOR_BOUND,
+                                         doc="multiplicative factor of each training environment")
+    test_factor_low: float = bounded(-1.0, ge=-FACTOR_BOUND, le=FACTOR_BOUND)
+    test_factor_high: float = bounded(1.0, ge=-FACTOR_BOUND, le=FACTOR_BOUND)
     orthogonal_test_matrix: bool = bounded(False, doc="released code: a random orthogonal test matrix instead of U(low, high) factors")
     env_index_feature: bool = bounded(False, doc="released code: append the environment index (train 0, 1, ...; test 3) as a feature")
     state_noise_std: float = bounded(0.0, ge=0.0, doc="released code: N(0, std^2) on the copied state variables (0.001)")
@@ -188,7 +193,9 @@ class TrainConfig:
     """Every network of every method, unless the method's ``networks`` names the role."""
     log_every: int = bounded(100, ge=1, doc="iterations between recorded training-curve points")
     on_nonfinite: str = bounded("error", choices=("error", "mark_failed"),
-                                doc="a member whose loss is non-finite stops the run, or is marked failed")
+                                doc="a member whose loss is non-finite or diverges stops the run, or is marked failed")
+    divergence_factor: float = bounded(1e6, ge=0.0, doc="a member diverges when a logged window's mean |loss| "
+                                       "exceeds this times its first window's (at least 1); 0 = off")
 
 
 @dataclass
@@ -218,6 +225,8 @@ class EBMConfig:
     grad_clip: float = bounded(0.1, ge=0.0, doc="per-member gradient-norm clip (released code: 0.1); 0 = off")
     scaling: str = bounded("standardise", choices=("standardise", "none"))
     released_langevin_ascent: bool = bounded(False, doc="released code: Langevin steps go *up* the energy")
+    divergence_factor: float = bounded(1e6, ge=0.0, doc="a member's fit diverges when its energies' magnitude "
+                                       "exceeds this times their first iteration's (at least 1); 0 = off")
 
 
 @dataclass
@@ -383,6 +392,11 @@ class RuntimeConfig:
     operators: str = bounded("auto", choices=("auto", "ours", "torch"),
                              doc="our CPU operators (auto: where they build and pass a self-check) or torch's")
     progress: bool = True
+    executor: str = bounded("local", choices=("local", "ray"),
+                            doc="local worker processes, or Ray tasks on the cluster at ray_address (docs/cluster.md)")
+    ray_address: str = bounded("auto", doc="the Ray cluster: host:port of its head, ray://host:port, auto (RAY_ADDRESS "
+                                           "or the cluster `ray start` runs here) or local (a private one-machine instance)")
+    ray_retries: int = bounded(2, ge=0, doc="times Ray reruns a member group whose worker died")
 
     def n_workers(self) -> int:
         """``workers``, with 0 resolved to the number of cores."""
@@ -410,8 +424,17 @@ def _check_value(path: str, value: Any, meta: dict[str, Any]) -> None:
     choices = meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"params.yaml key '{path}': {value!r} is not one of {list(choices)}")
+    if isinstance(value, list):
+        for i, item in enumerate(value):
+            if isinstance(item, (int, float)) and not isinstance(item, bool):
+                _check_bounds(f"{path}[{i}]", item, meta)
+        return
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return
+    _check_bounds(path, value, meta)
+
+
+def _check_bounds(path: str, value: float, meta: dict[str, Any]) -> None:
     for op, bound, ok in (
         (">=", meta.get("ge"), lambda v, b: v >= b),
         (">", meta.get("gt"), lambda v, b: v > b),

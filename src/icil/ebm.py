@@ -21,11 +21,11 @@ from pathlib import Path
 
 import torch
 
-from icil.config import ConfigError, EBMConfig, EncoderConfig, parse_section
+from icil.config import ConfigError, EBMConfig, EncoderConfig, RuntimeConfig, parse_section
 from icil.data.pooled import Pooled
 from icil.nn.batched import member_generators
 from icil.nn.factory import MemberNetwork
-from icil.parallel import map_in_processes, member_groups
+from icil.parallel import group_count, map_jobs, member_groups
 from icil.nn.optim import MemberAdam
 from icil.seeding import derive_seed
 
@@ -168,9 +168,11 @@ class PCDTrainer:
         return loss.detach(), e_pos.detach().mean(1), e_neg.detach().mean(1)
 
     def train(self, progress=None, label: str = "") -> EBMHistory:
-        """Every iteration; a member whose loss or energies turn non-finite stops the fit
-        (:class:`NonFiniteEnergyError` naming the member's seed and the iteration)."""
+        """Every iteration; a member whose loss or energies turn non-finite, or whose energies grow past
+        ``ebm.divergence_factor`` times their first magnitude, stops the fit (:class:`NonFiniteEnergyError`
+        naming the member's seed and the iteration)."""
         rows = []
+        reference = None  # [M] the first iteration's energy magnitude, at least 1
         for it in progress or range(self.cfg.iterations):
             row = self.step()
             bad = ~(torch.isfinite(row[0]) & torch.isfinite(row[1]) & torch.isfinite(row[2]))
@@ -179,6 +181,16 @@ class PCDTrainer:
                 raise NonFiniteEnergyError(
                     f"ebm {label}: the energy model of the member with seed {seed} became non-finite at iteration "
                     f"{it} (loss {float(row[0][bad][0])}); lower ebm.learning_rate or ebm.step_size")
+            level = torch.maximum(row[1].abs(), row[2].abs())
+            if reference is None:
+                reference = level.clamp(min=1.0)
+            elif self.cfg.divergence_factor > 0 and bool((level > self.cfg.divergence_factor * reference).any()):
+                i = int(torch.nonzero(level > self.cfg.divergence_factor * reference)[0])
+                raise NonFiniteEnergyError(
+                    f"ebm {label}: the energy model of the member with seed {self.seeds[i]} diverged at iteration "
+                    f"{it} (energies of magnitude {float(level[i]):.3g}, over ebm.divergence_factor "
+                    f"{self.cfg.divergence_factor:g} x the first iteration's {float(reference[i]):.3g}); lower "
+                    "ebm.learning_rate or ebm.step_size")
             rows.append(row)
         return EBMHistory(*(torch.stack([r[i] for r in rows]) for i in range(3)))
 
@@ -206,7 +218,7 @@ def diagnostics(trainer: PCDTrainer, n_random: int = 1000) -> dict[str, list[flo
     """Mean energy per member of its expert observations, of U(-1, 1) draws in the model's input
     space (where the sampler starts; ``n_random`` of them, fewer for frames) and of the final buffer
     samples."""
-    model, m, shape = trainer.model, len(trainer.seeds), trainer.shape
+    model, shape = trainer.model, trainer.shape
     e_data = trainer.pool.mean_energy(model)
     n_random = n_random if math.prod(shape) * n_random * 4 <= NOISE_AHEAD_BYTES else ENERGY_CHUNK
     draws = torch.stack([torch.rand(n_random, *shape, generator=g) * 2 - 1
@@ -299,17 +311,19 @@ def fit_job(job: EnergyJob, position: int = 0) -> EnergyFit:
     return fit_members(job.pool, job.cfg, job.seeds, job.progress, job.label, job.device, job.encoder, position)
 
 
-def fit_parallel(pool: Pooled, cfg: EBMConfig, seeds: list[int], workers: int, progress: bool = False,
-                 label: str = "", device: str = "cpu", encoder: EncoderConfig | None = None) -> EnergyFit:
-    """:func:`fit_members` with the members split over ``workers`` processes (results unchanged); a
-    replay buffer over the memory bound stops before any work (ConfigError naming the key)."""
-    groups = member_groups(len(seeds), workers)
+def fit_parallel(pool: Pooled, cfg: EBMConfig, seeds: list[int], runtime: RuntimeConfig, label: str = "",
+                 encoder: EncoderConfig | None = None) -> EnergyFit:
+    """:func:`fit_members` with the members split into :func:`icil.parallel.group_count` groups on the
+    executor ``runtime`` names (results unchanged; its ``progress`` and ``device`` apply); a replay
+    buffer over the memory bound stops before any work (ConfigError naming the key)."""
+    groups = member_groups(len(seeds), group_count(runtime))
     check_buffer_memory(max(len(g) for g in groups), pool.obs_shape, cfg.buffer_size)
-    if len(groups) == 1:
+    progress, device = runtime.progress, runtime.device
+    if len(groups) == 1 and runtime.executor == "local":
         return fit_members(pool, cfg, seeds, progress, label, device, encoder)
     jobs = [EnergyJob(pool.select(list(g)), cfg, [seeds[i] for i in g], progress, label, device, encoder)
             for g in groups]
-    parts = map_in_processes(fit_job, jobs)
+    parts = map_jobs(fit_job, jobs, runtime, f"ebm {label}")
     return EnergyFit(
         {k: torch.cat([p.state_dict[k] for p in parts]) for k in parts[0].state_dict},
         EBMHistory(*(torch.cat([getattr(p.history, f) for p in parts], 1) for f in ("loss", "energy_pos", "energy_neg"))),

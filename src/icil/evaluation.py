@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -123,6 +124,9 @@ def evaluate_atari_members(method: Method, gym_id: str, config: AtariConfig, ang
 @dataclass(frozen=True)
 class EvalJob:
     """One group of members to evaluate in one split (picklable, for worker processes)."""
+
+    FILE_FIELDS: ClassVar[tuple[str, ...]] = ("expert_model", "expert_vecnormalize")
+    """Fields naming files the job reads (sent with it to a Ray worker, :mod:`icil.cluster`)."""
 
     method: str
     method_config: object

@@ -30,6 +30,8 @@ from stable_baselines3.common.vec_env import (
 )
 from tqdm import tqdm
 
+from icil.atomic import atomic_file
+
 ALGOS: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "ppo": PPO}
 
 MODEL_FILE = "model.zip"
@@ -65,6 +67,14 @@ def _plain(value: Any) -> Any:
     if isinstance(value, Sequence) and not isinstance(value, str):
         return [_plain(v) for v in value]
     return value
+
+
+def quiet_logger() -> Any:
+    """An SB3 logger that writes nowhere (SB3's default creates a /tmp/SB3-<date> folder per run and
+    leaves it behind; our callbacks report progress)."""
+    from stable_baselines3.common.logger import Logger
+
+    return Logger(folder=None, output_formats=[])
 
 
 def _parse_schedule(key: str, value: Any) -> Any:
@@ -125,14 +135,10 @@ def save_model(model: BaseAlgorithm, path: Path) -> None:
 
 def _atomic_save(save: Callable[[Path], None], path: Path) -> None:
     """Run `save(tmp)` on a temp file beside `path`, fsync it, then rename it onto `path`."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
-    try:
+    with atomic_file(path) as tmp:
         save(tmp)
         with tmp.open("rb") as handle:
             os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 class _Progress(BaseCallback):
@@ -238,6 +244,7 @@ def train_expert(
         eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
     try:
         model = ALGOS[algo](env=env, seed=seed, device="cpu", verbose=0, **kwargs)
+        model.set_logger(quiet_logger())
         evaluator = _EvalStop(eval_env, eval_every, eval_episodes, target_return)
         callbacks: list[BaseCallback] = [evaluator] + ([_Progress(max_timesteps)] if progress else [])
         model.learn(total_timesteps=max_timesteps, callback=CallbackList(callbacks))

@@ -1,5 +1,6 @@
-"""The one place where work is spread over worker processes (``runtime.workers``): the member groups of
-the train, ebm and MIMIC stages and the evaluation jobs.
+"""The one place where work is spread over worker processes (``runtime.workers``), or over a Ray cluster
+(``runtime.executor: ray``, :mod:`icil.cluster`): the member groups of the train, ebm and MIMIC stages
+and the evaluation jobs.
 
 Results must not depend on the split. Member-batched operators give each member the same bits
 whatever its neighbours, with one exception among torch's operators: ``bmm`` over a single matrix
@@ -15,16 +16,42 @@ the bars of a stage's workers never overwrite each other.
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from icil.nn.allocator import huge_pages_for_workers
 
+if TYPE_CHECKING:
+    from icil.config import RuntimeConfig
+
 R = TypeVar("R")
+
+
+def group_count(runtime: RuntimeConfig) -> int:
+    """How many groups a stage splits its members into: ``runtime.workers`` (0: one per core here, or
+    one per CPU of the Ray cluster)."""
+    if runtime.executor == "ray":
+        from icil.cluster import cluster_workers
+
+        return cluster_workers(runtime)
+    return runtime.n_workers()
+
+
+def map_jobs(fn: Callable[[Any, int], R], jobs: Sequence[Any], runtime: RuntimeConfig, label: str, *,
+             workers: int | None = None, huge_pages: bool = False) -> list[R]:
+    """``[fn(job, position) ...]`` on the executor ``runtime.executor`` names: local processes
+    (:func:`map_in_processes`, ``workers`` of them, default one per job) or Ray tasks
+    (:func:`icil.cluster.map_on_ray`; ``label`` names the stage's work in its progress bar and errors)."""
+    if runtime.executor == "ray":
+        from icil.cluster import map_on_ray
+
+        return map_on_ray(fn, jobs, runtime, label)
+    return map_in_processes(fn, jobs, workers, huge_pages=huge_pages)
 
 
 def member_groups(n_members: int, workers: int) -> list[np.ndarray]:
@@ -55,16 +82,19 @@ def map_in_processes(fn: Callable[[Any, int], R], jobs: Sequence[Any], workers: 
         if huge_pages:
             stack.enter_context(huge_pages_for_workers())
         pool = stack.enter_context(ProcessPoolExecutor(n, mp_context=context, initializer=start_worker,
-                                                       initargs=(lock,)))
+                                                       initargs=(lock, os.getpid())))
         return list(pool.map(fn, jobs, positions))
 
 
-def start_worker(lock: Any) -> None:
-    """A worker's start: the stage's progress-bar lock, and death with the stage (:func:`die_with_parent`)."""
+def start_worker(lock: Any, stage_pid: int) -> None:
+    """A worker's start: death with the stage (:func:`die_with_parent`; a stage that died before that
+    took hold already has another parent, and the worker leaves at once), then the progress-bar lock."""
     from tqdm.auto import tqdm
 
-    tqdm.set_lock(lock)
     die_with_parent()
+    if os.getppid() != stage_pid:
+        os._exit(1)
+    tqdm.set_lock(lock)
 
 
 PR_SET_PDEATHSIG = 1

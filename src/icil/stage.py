@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
-import shutil
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
+from icil.atomic import atomic_dir, atomic_write_text  # noqa: F401  (the stage scripts import them from here)
+from icil.cluster import ClusterError, connect
 from icil.config import ConfigError
 from icil.params import Params, load_params
 from icil.nn import accel
@@ -80,19 +79,36 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None, set
 def setup(params_path: str, overrides: list[str] | None = None, setup_name: str | None = None,
           profile: str | None = None) -> Params:
     """Validate the params file (with ``overrides``) and apply the runtime settings: threads, the
-    device (``runtime.device`` becomes ``cpu`` or ``cuda``) and the operators (``runtime.operators``,
+    device (``runtime.device`` becomes ``cpu`` or ``cuda``; with ``runtime.executor: ray``, the cluster's,
+    after :func:`icil.cluster.connect` checked it) and the operators (``runtime.operators``,
     or the environment variable ICIL_OPERATORS where set; our CPU operators are built and checked
     once here, see :mod:`icil.nn.accel`); ``setup_name`` applies a set-up of the set-up study and
     ``profile`` a profile of the Atari experiment. Exit naming the key on a bad value."""
     try:
         params = load_params(params_path, overrides, setup_name, profile)
-        params.runtime.device = resolve_device(params.runtime.device)
         accel.configure(os.environ.get(accel.ENV_VAR) or params.runtime.operators)
-    except (ConfigError, accel.OperatorsUnavailable) as err:
+        if params.runtime.executor == "ray":
+            params.runtime.device = resolve_device(connect(params.runtime), local=False)
+        else:
+            params.runtime.device = resolve_device(params.runtime.device)
+    except (ConfigError, accel.OperatorsUnavailable, ClusterError) as err:
         raise SystemExit(f"error: {err}") from None
     torch.set_num_threads(params.runtime.torch_threads)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    exit_on_termination()
     return params
+
+
+def exit_on_termination() -> None:
+    """SIGTERM and SIGHUP (a closed terminal, a scheduler's stop) end the stage as an exception would:
+    its temps are removed, its worker processes end and its MLflow run is marked failed."""
+    import signal
+
+    def stop(signum: int, _frame: Any) -> None:
+        raise SystemExit(f"error: stopped by {signal.Signals(signum).name}")
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, stop)
 
 
 def provenance_columns(params: Params) -> dict[str, str]:
@@ -102,54 +118,44 @@ def provenance_columns(params: Params) -> dict[str, str]:
     return {f"run_{k}": info[k] for k in ("cpu_capability", "device", "operators")}
 
 
+def stage_name(default: str) -> str:
+    """DVC's name of the running stage (``DVC_STAGE``), else ``default`` (a stage script run by hand)."""
+    return os.environ.get("DVC_STAGE") or default
+
+
+def check_members_trained(stage: str, members: list[Any], failed: Any, failed_at: Any) -> None:
+    """Warn naming the members that failed in training (``train.on_nonfinite: mark_failed``); exit when
+    every member failed, so that a slice of failures never passes as a result."""
+    import warnings
+
+    names = [f"n{m.n_traj}-r{m.repetition}" + (f" (iteration {int(at)})" if at >= 0 else "")
+             for m, f, at in zip(members, failed, failed_at) if f]
+    if len(names) == len(members):
+        raise SystemExit(f"error: stage {stage}: every member failed in training ({', '.join(names[:5])}"
+                         f"{', ...' if len(names) > 5 else ''}): nothing to keep")
+    if names:
+        warnings.warn(f"icil: stage {stage}: {len(names)} of {len(members)} members failed in training and are marked "
+                      f"failed (left out of every figure and table): {', '.join(names)}", stacklevel=2)
+
+
 def repo_root() -> Path:
     """The repository root (DVC's DVC_ROOT while a stage runs, else the current folder)."""
     return Path(os.environ.get("DVC_ROOT", ".")).resolve()
 
 
-@contextmanager
-def atomic_dir(out: Path) -> Iterator[Path]:
-    """Yield a temp folder beside ``out``; on success it replaces ``out`` (the old one is renamed aside
-    first and removed after, so that ``out`` is missing only between two renames)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
-    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would hide outputs from the user's group
-    old = out.parent / f".{out.name}.{tmp.name}.old"
-    try:
-        yield tmp
-        if out.exists():
-            os.replace(out, old)
-        os.replace(tmp, out)
-    finally:
-        for leftover in (tmp, old):
-            if leftover.is_dir():
-                shutil.rmtree(leftover)
-            elif leftover.exists():
-                leftover.unlink()
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide outputs from the user's group
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    """``data`` as JSON (NaN and infinities, which JSON has not, written as null), atomically."""
+    atomic_write_text(path, json.dumps(_json_safe(data), indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def _json_safe(data: Any) -> Any:
+    if isinstance(data, float) and not math.isfinite(data):
+        return None
+    if isinstance(data, dict):
+        return {k: _json_safe(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_json_safe(v) for v in data]
+    return data
 
 
 def read_json(path: Path, what: str) -> Any:

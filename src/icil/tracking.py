@@ -263,9 +263,9 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
     base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
             "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"),
             **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
-    mark_dead_runs_killed(client, experiment_id)
-    owner = {"run.host": socket.gethostname(), "run.pid": str(os.getpid())}
-    run = client.create_run(experiment_id, tags={**base, **owner, "mlflow.runName": run_name})
+    mark_dead_runs_killed(client, prefix)
+    base.update({"run.host": socket.gethostname(), "run.pid": str(os.getpid())})  # children carry them too
+    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": run_name})
     return client, run.info.run_id, experiment_id, base
 
 
@@ -299,11 +299,15 @@ def _link(client: Any, run_id: str, prefix: str, links: Mapping[str, Link]) -> N
         client.set_tag(run_id, "mlflow.note.content", "Built on:\n" + "\n".join(lines))
 
 
-def mark_dead_runs_killed(client: Any, experiment_id: str) -> None:
-    """Parent runs of this experiment still RUNNING whose stage process (on this host) is gone were killed:
-    mark them so (MLflow's KILLED), so that no run stays RUNNING forever."""
+def mark_dead_runs_killed(client: Any, prefix: str) -> None:
+    """Runs of the project's experiments (``<prefix>/...``) still RUNNING whose stage process (on this
+    host) is gone were killed: mark them so (MLflow's KILLED), parents and children alike, so that no
+    run stays RUNNING forever."""
     host = socket.gethostname()
-    runs = client.search_runs([experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
+    experiments = [e.experiment_id for e in client.search_experiments(filter_string=f"name LIKE '{prefix}/%'")]
+    if not experiments:
+        return
+    runs = client.search_runs(experiments, filter_string="attributes.status = 'RUNNING'", max_results=1000)
     for run in runs:
         tags = run.data.tags
         if tags.get("run.host") != host or not tags.get("run.pid", "").isdigit():

@@ -8,26 +8,27 @@ Members can be split over worker processes; a member's result does not depend on
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from icil.config import TrainConfig
+from icil.config import RuntimeConfig, TrainConfig
 from icil.data import demos as demo_io
 from icil.data.members import Member, MemberData, MinibatchSampler
 from icil.ebm import load_energy
 from icil.methods.base import Method, TaskSpec
 from icil.methods.registry import build_method
 from icil.nn.allocator import keep_freed_memory
-from icil.parallel import map_in_processes, member_groups
+from icil.parallel import group_count, map_jobs, member_groups
 
 class NonFiniteLossError(RuntimeError):
-    """A member's loss became NaN or infinite."""
+    """A member's loss (or another of its training terms) became NaN or infinite, or diverged."""
 
 
 @dataclass
@@ -53,6 +54,9 @@ class TrainResult:
 @dataclass(frozen=True)
 class TrainJob:
     """Everything a (possibly remote) worker needs to train a group of members."""
+
+    FILE_FIELDS: ClassVar[tuple[str, ...]] = ("demos_path", "energy_path")
+    """Fields naming files the job reads (sent with it to a Ray worker, :mod:`icil.cluster`)."""
 
     method: str
     method_config: Any
@@ -91,11 +95,16 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     logged: list[int] = []
     bar = tqdm(range(job.train.iterations), desc=f"train {job.env_name}/{job.method} [worker {position + 1}: {n} members]",
                disable=not job.progress, position=position, mininterval=2.0)
+    reference: np.ndarray | None = None  # [M] each member's first window's max(|mean loss|, 1)
     for it in bar:
         metrics = method.train_step(sampler.sample(), it)
-        bad = ~torch.isfinite(metrics["loss"])
-        if bool(bad.any()):
-            _handle_nonfinite(job, bad.cpu().numpy(), failed_at, it)
+        terms = [k for k, v in metrics.items() if v.shape == metrics["loss"].shape]
+        finite = torch.isfinite(torch.stack([metrics[k] for k in terms]))  # [terms, M]
+        if not bool(finite.all()):
+            new = (~finite.all(0)).cpu().numpy() & (failed_at < 0)
+            if new.any():
+                term = terms[int(np.flatnonzero(~finite[:, int(np.flatnonzero(new)[0])].cpu().numpy())[0])]
+                _member_failed(job, new, failed_at, it, f"a non-finite {term}")
         for k, v in metrics.items():
             sums[k] = sums[k] + v if k in sums else v.clone()
         if (it + 1) % job.train.log_every == 0 or it + 1 == job.train.iterations:
@@ -104,6 +113,17 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
                 history.setdefault(k, []).append((v / window).double().cpu().numpy())
             logged.append(it + 1)
             sums = {}
+            level = np.abs(history["loss"][-1])
+            if reference is None:
+                reference = np.maximum(level, 1.0)
+            elif job.train.divergence_factor > 0:
+                diverged = (level > job.train.divergence_factor * reference) & (failed_at < 0)
+                if diverged.any():
+                    i = int(np.flatnonzero(diverged)[0])
+                    _member_failed(job, diverged, failed_at, it,
+                                   f"a diverging loss (mean |loss| {level[i]:.3g} over the last {window} iterations, "
+                                   f"over train.divergence_factor {job.train.divergence_factor:g} x its first "
+                                   f"window's {reference[i]:.3g})")
             ok = failed_at < 0
             if ok.any():
                 bar.set_postfix(loss=f"{history['loss'][-1][ok].mean():.4f}")
@@ -121,14 +141,15 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     )
 
 
-def _handle_nonfinite(job: TrainJob, bad: np.ndarray, failed_at: np.ndarray, iteration: int) -> None:
-    new = bad & (failed_at < 0)
+def _member_failed(job: TrainJob, new: np.ndarray, failed_at: np.ndarray, iteration: int, what: str) -> None:
+    """Members ``new`` [M] (not failed before) have ``what`` at ``iteration``: stop naming the first
+    (``train.on_nonfinite: error``) or mark them failed there."""
     if job.train.on_nonfinite == "error":
-        i = int(np.flatnonzero(bad)[0])
-        m = job.members[i]
+        m = job.members[int(np.flatnonzero(new)[0])]
         raise NonFiniteLossError(
             f"method {job.method!r} on {job.env_name}: member n_traj={m.n_traj}, repetition={m.repetition} "
-            f"has a non-finite loss at iteration {iteration} (set train.on_nonfinite: mark_failed to continue)")
+            f"has {what} at iteration {iteration} (lower the learning rate, or set train.on_nonfinite: mark_failed "
+            "to go on without it)")
     failed_at[new] = iteration
 
 
@@ -154,13 +175,14 @@ def merge_results(parts: list[TrainResult]) -> TrainResult:
     )
 
 
-def train_parallel(job: TrainJob, workers: int) -> TrainResult:
-    """Train ``job`` with its members split over ``workers`` processes (1: in this process)."""
-    groups = split_members(job.members, workers)
-    if len(groups) == 1:
+def train_parallel(job: TrainJob, runtime: RuntimeConfig) -> TrainResult:
+    """Train ``job`` with its members split into :func:`icil.parallel.group_count` groups, on the
+    executor ``runtime`` names (one local group: in this process)."""
+    groups = split_members(job.members, group_count(runtime))
+    if len(groups) == 1 and runtime.executor == "local":
         return train_members(job)
-    jobs = [TrainJob(**{**job.__dict__, "members": g}) for g in groups]
-    return merge_results(map_in_processes(train_members, jobs, huge_pages=True))
+    jobs = [dataclasses.replace(job, members=g) for g in groups]
+    return merge_results(map_jobs(train_members, jobs, runtime, f"train {job.env_name}/{job.method}", huge_pages=True))
 
 
 def load_method(name: str, config: Any, task: TaskSpec, train: TrainConfig, members: list[Member],

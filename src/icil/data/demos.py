@@ -24,14 +24,14 @@ matrices of the training environments.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from icil.atomic import atomic_file
 
 if TYPE_CHECKING:
     from icil.data.frames import FrameDemonstrations
@@ -116,6 +116,10 @@ def load(path: Path) -> "Demonstrations | FrameDemonstrations":
         raise DemoFormatError(f"demonstration file {path} has format version {meta.get('format_version')}, "
                               f"expected {FORMAT_VERSION}; re-run the demos stage")
     check_arrays(path, contents, ARRAYS, (PER_TRANSITION, PER_EPISODE))
+    for name, (_, kind) in ARRAYS.items():
+        if kind == "f" and not np.isfinite(contents[name]).all():
+            row = int(np.flatnonzero(~np.isfinite(contents[name]).reshape(len(contents[name]), -1).all(1))[0])
+            raise DemoFormatError(f"demonstration file {path}: array {name!r} has non-finite values (first in row {row})")
     if contents["episode_ids"].size and contents["episode_ids"].max() >= len(contents["episode_env"]):
         raise DemoFormatError(f"demonstration file {path}: episode_ids point past the episode table")
     return Demonstrations(meta=meta, **contents)
@@ -123,15 +127,8 @@ def load(path: Path) -> "Demonstrations | FrameDemonstrations":
 
 def write_archive(path: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
     """``arrays`` and the JSON ``meta`` as one ``.npz`` at ``path``, atomically (temp file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
 
 
 def read_archive(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -144,7 +141,12 @@ def read_archive(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
             contents = {k: archive[k] for k in archive.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise DemoFormatError(f"cannot read demonstration file {path}: {err}") from None
-    meta = json.loads(str(contents.pop("meta"))) if "meta" in contents else {}
+    try:
+        meta = json.loads(str(contents.pop("meta"))) if "meta" in contents else {}
+    except json.JSONDecodeError as err:
+        raise DemoFormatError(f"demonstration file {path}: its meta is not valid JSON ({err})") from None
+    if not isinstance(meta, dict):
+        raise DemoFormatError(f"demonstration file {path}: its meta is a JSON {type(meta).__name__}, not an object")
     return contents, meta
 
 

@@ -177,12 +177,13 @@ class MinibatchSampler:
         self._gathered_from, self._gathered_to = self._pos, self._pos + len(chunk)
 
     def diagnostic_batch(self, per_env: int = 256) -> Batch:
-        """Each member's first ``per_env`` transitions of every training environment (fewer where the
-        smallest member has fewer), a fixed batch for after-training diagnostics."""
+        """Each member's first ``per_env`` transitions of every training environment (cycled where it has
+        fewer), a fixed batch for after-training diagnostics that depends on the member alone, not on
+        which members share its group."""
         data = self.data
-        n = int(min(per_env, int(data.counts.min())))
-        index = (data.start.unsqueeze(-1) + torch.arange(n)).reshape(-1).to(data.device)  # [M*E*n]
-        shape = (*data.start.shape, n)
+        offsets = torch.arange(per_env) % data.counts.unsqueeze(-1)  # [M, E, per_env]
+        index = (data.start.unsqueeze(-1) + offsets).reshape(-1).to(data.device)  # [M*E*per_env]
+        shape = (*data.start.shape, per_env)
         return Batch(data.gather(index).reshape(*shape, *data.obs_shape),
                      data.actions.index_select(0, index).reshape(shape),
                      data.gather(index, following=True).reshape(*shape, *data.obs_shape))

@@ -20,7 +20,7 @@ from icil.data import demos as demo_io
 from icil.mimic import covariates as cov
 from icil.mimic import datacard, environments, features, reader, ventilation
 from icil.mimic.cohort import build_cohort, trajectory_hours
-from icil.mimic.schema import USED, MimicInputError, check_folder
+from icil.mimic.schema import USED, MimicInputError, check_folder, verify_compressed
 from icil.mimic.synthetic import MARKER
 from icil.seeding import derive_seed
 
@@ -49,7 +49,7 @@ def _hours_since(times: pd.Series, intime: np.ndarray) -> np.ndarray:
     return np.floor((times.to_numpy() - intime) / np.timedelta64(1, "h")).astype(np.int64)
 
 
-def _chart_keeper(stays: pd.DataFrame, hours: int) -> Callable[[pd.DataFrame], dict[str, pd.DataFrame]]:
+def _chart_keeper(stays: pd.DataFrame, hours: int, path: Path) -> Callable[[pd.DataFrame], dict[str, pd.DataFrame]]:
     """Per CHARTEVENTS chunk: covariate rows (stay row, hour, item, value; inside [INTIME, OUTTIME]
     and the first ``hours``) and ventilation rows (all of the stay's, for the durations logic)."""
     row_of = pd.Series(np.arange(len(stays)), index=stays.ICUSTAY_ID.to_numpy())
@@ -63,7 +63,7 @@ def _chart_keeper(stays: pd.DataFrame, hours: int) -> Callable[[pd.DataFrame], d
         out = {}
         if len(feat):
             row = row_of.loc[feat.ICUSTAY_ID.to_numpy()].to_numpy()
-            time = pd.to_datetime(feat.CHARTTIME, format=reader.TIME_FORMAT, errors="coerce")
+            time = reader.to_times(feat.CHARTTIME, path, "CHARTTIME")
             hour = _hours_since(time, intime[row])
             inside = ((time.to_numpy() >= intime[row]) & (time.to_numpy() <= outtime[row]) & (hour < hours))
             out["features"] = pd.DataFrame({"row": row[inside], "time": time.to_numpy()[inside],
@@ -72,14 +72,14 @@ def _chart_keeper(stays: pd.DataFrame, hours: int) -> Callable[[pd.DataFrame], d
         if len(vent):
             out["ventilation"] = pd.DataFrame({
                 "ICUSTAY_ID": vent.ICUSTAY_ID.to_numpy(), "ITEMID": vent.ITEMID.to_numpy(),
-                "CHARTTIME": pd.to_datetime(vent.CHARTTIME, format=reader.TIME_FORMAT, errors="coerce").to_numpy(),
+                "CHARTTIME": reader.to_times(vent.CHARTTIME, path, "CHARTTIME").to_numpy(),
                 "VALUE": vent.VALUE.astype(str).to_numpy(), "ERROR": vent.ERROR.to_numpy()})
         return out
 
     return keep
 
 
-def _lab_keeper(stays: pd.DataFrame, hours: int, before_h: float) -> Callable[[pd.DataFrame], dict[str, pd.DataFrame]]:
+def _lab_keeper(stays: pd.DataFrame, hours: int, before_h: float, path: Path) -> Callable[[pd.DataFrame], dict[str, pd.DataFrame]]:
     """Per LABEVENTS chunk: covariate rows of the stays' admissions in [INTIME - before_h, OUTTIME],
     values > 0 (base excess may be negative); labs before INTIME count as hour 0."""
     by_hadm = stays.reset_index(drop=True).reset_index()[["index", "HADM_ID", "INTIME", "OUTTIME"]]
@@ -90,7 +90,7 @@ def _lab_keeper(stays: pd.DataFrame, hours: int, before_h: float) -> Callable[[p
         lab = lab[(lab.VALUENUM > 0) | lab.ITEMID.isin(list(NEGATIVE_LABS))]
         if not len(lab):
             return {}
-        lab = lab.assign(CHARTTIME=pd.to_datetime(lab.CHARTTIME, format=reader.TIME_FORMAT, errors="coerce"))
+        lab = lab.assign(CHARTTIME=reader.to_times(lab.CHARTTIME, path, "CHARTTIME"))
         m = lab.merge(by_hadm, on="HADM_ID")
         t = m.CHARTTIME.to_numpy()
         inside = (t >= m.INTIME.to_numpy() - np.timedelta64(int(before_h * 3600), "s")) & (t <= m.OUTTIME.to_numpy())
@@ -132,6 +132,7 @@ def extract(folder: Path, cfg: MimicConfig, progress: bool = True,
     """Run the whole extraction on ``folder`` (see the module doc); bad input raises
     :class:`MimicInputError` naming the file, column or count before the events are read."""
     paths = check_folder(folder)
+    verify_compressed(paths, progress)
     synthetic = (folder / MARKER).exists()
     limit = cfg.reader.memory_limit_mb
     small = {t: reader.read_table(paths[t], USED[t], limit, progress) for t in ("PATIENTS", "ADMISSIONS", "ICUSTAYS")}
@@ -160,18 +161,23 @@ def extract(folder: Path, cfg: MimicConfig, progress: bool = True,
     hours = cfg.cohort.hours
 
     budget = [int(limit * 2**20 * reader.KEPT_SHARE)]
-    chart = reader.stream(paths["CHARTEVENTS"], USED["CHARTEVENTS"], limit, _chart_keeper(sel, hours), progress, budget)
+    # every other file is read (and so checked) before the long read of CHARTEVENTS
     labs = reader.stream(paths["LABEVENTS"], USED["LABEVENTS"], limit,
-                         _lab_keeper(sel, hours, cfg.reader.lab_hours_before), progress, budget)
+                         _lab_keeper(sel, hours, cfg.reader.lab_hours_before, paths["LABEVENTS"]), progress, budget)
     proc = reader.stream(paths["PROCEDUREEVENTS_MV"], USED["PROCEDUREEVENTS_MV"], limit,
                          lambda c: {"rows": c[c.ICUSTAY_ID.isin(sel.ICUSTAY_ID)
                                               & c.ITEMID.isin(list(ventilation.EXTUBATION_PROCEDURES))]},
                          progress, budget).get("rows")
-    proc = reader.parse_times(proc) if proc is not None else pd.DataFrame(
+    proc = reader.parse_times(proc, paths["PROCEDUREEVENTS_MV"]) if proc is not None else pd.DataFrame(
         {"ICUSTAY_ID": [], "STARTTIME": pd.Series(dtype="datetime64[ns]"), "ITEMID": []})
+    chart = reader.stream(paths["CHARTEVENTS"], USED["CHARTEVENTS"], limit, _chart_keeper(sel, hours, paths["CHARTEVENTS"]),
+                          progress, budget)
 
     vent_rows = chart.get("ventilation", pd.DataFrame(columns=["ICUSTAY_ID", "ITEMID", "CHARTTIME", "VALUE", "ERROR"]))
     eps = ventilation.episodes(ventilation.classify(vent_rows, proc))
+    if not len(eps):
+        warn(f"warning: no ventilation episode in {paths['CHARTEVENTS']} for any of the {len(sel)} stays: every "
+             "action is 0 (check the file's ventilation item ids and CHARTTIME column)")
     actions = ventilation.hourly_flags(eps, sel, hours)
 
     chart_feat = _covariate_values(chart.get("features", _empty_features()), CHART_FEATURES)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm.auto import tqdm
 
-from icil.mimic.schema import DATE_COLUMNS, TIME_FORMAT, MimicInputError
+from icil.mimic.schema import DATE_COLUMNS, TIME_TEXT, MimicInputError
 
 RAW_ROW_BYTES = 600
 """Bytes pandas needs per parsed row of the read columns (strings as objects), measured generously."""
@@ -37,11 +37,23 @@ def chunk_rows(memory_limit_mb: int) -> int:
     return max(10_000, int(memory_limit_mb * 2**20 * CHUNK_SHARE / RAW_ROW_BYTES))
 
 
-def parse_times(df: pd.DataFrame) -> pd.DataFrame:
-    """Parse the MIMIC timestamp columns of ``df`` (``YYYY-MM-DD HH:MM:SS``, empty = NaT)."""
+def to_times(values: pd.Series, path: Path, column: str) -> pd.Series:
+    """MIMIC timestamps (``YYYY-MM-DD HH:MM:SS``, also without seconds; empty = NaT) as datetimes; any
+    other text stops naming the file and the column (rather than turning into blanks)."""
+    times = pd.to_datetime(values, format="ISO8601", errors="coerce")
+    unparsed = values[times.isna() & values.notna()].astype(str).str.strip()
+    unparsed = unparsed[unparsed != ""]
+    if len(unparsed):
+        raise MimicInputError(f"MIMIC-III file {path}, column {column}: {unparsed.iloc[0]!r} is not a time "
+                              f"(expected {TIME_TEXT}; {len(unparsed)} such values in this part of the file)")
+    return times
+
+
+def parse_times(df: pd.DataFrame, path: Path) -> pd.DataFrame:
+    """Parse the MIMIC timestamp columns of ``df``, read from ``path`` (:func:`to_times`)."""
     for col in DATE_COLUMNS:
         if col in df:
-            df[col] = pd.to_datetime(df[col], format=TIME_FORMAT, errors="coerce")
+            df[col] = to_times(df[col], path, col)
     return df
 
 
@@ -84,6 +96,6 @@ def read_table(path: Path, columns: tuple[str, ...], memory_limit_mb: int, progr
     table = stream(path, columns, memory_limit_mb, lambda c: {"rows": c}, progress).get("rows")
     if table is None:
         raise MimicInputError(f"MIMIC-III file {path} has a header but no rows")
-    return parse_times(table)
+    return parse_times(table, path)
 
 

@@ -45,7 +45,7 @@ USED: dict[str, tuple[str, ...]] = {
 """The columns the extraction reads; a file lacking one of them is refused before any work."""
 
 DATE_COLUMNS = ("DOB", "ADMITTIME", "INTIME", "OUTTIME", "CHARTTIME", "STARTTIME")
-TIME_FORMAT = "%Y-%m-%d %H:%M:%S"
+TIME_TEXT = "YYYY-MM-DD HH:MM:SS or YYYY-MM-DD HH:MM"
 
 
 class MimicInputError(ValueError):
@@ -69,16 +69,38 @@ def file_name(table: str, style: str) -> str:
 
 
 def read_header(path: Path) -> list[str]:
-    """The upper-cased column names in the first line of ``path``; an unreadable file names itself."""
+    """The upper-cased column names in the first line of ``path``; an unreadable file, or one without a
+    header or without rows, names itself."""
     opener = gzip.open if path.name.endswith(".gz") else open
     try:
         with opener(path, "rt", newline="") as fh:
-            line = fh.readline()
+            line, first_row = fh.readline(), fh.readline()
     except (OSError, EOFError, UnicodeDecodeError, zlib.error) as err:
         raise MimicInputError(f"cannot read MIMIC-III file {path}: {err}") from None
     if not line.strip():
         raise MimicInputError(f"MIMIC-III file {path} is empty (no header line)")
+    if not first_row.strip():
+        raise MimicInputError(f"MIMIC-III file {path} has a header but no rows")
     return [c.strip().strip('"').upper() for c in line.rstrip("\r\n").split(",")]
+
+
+def verify_compressed(paths: dict[str, Path], progress: bool = True) -> None:
+    """Decompress every ``.gz`` file of ``paths`` end to end (its CRC checked), so that a truncated or
+    corrupt download stops before the long read, naming the file. Plain CSV files are read as they are."""
+    from tqdm.auto import tqdm
+
+    for path in paths.values():
+        if not path.name.endswith(".gz"):
+            continue
+        try:
+            with open(path, "rb") as raw, tqdm.wrapattr(raw, "read", total=path.stat().st_size,
+                                                        desc=f"check {path.name}", disable=not progress,
+                                                        mininterval=2.0) as fh, gzip.open(fh) as unzipped:
+                while unzipped.read(1 << 24):
+                    pass
+        except (OSError, EOFError, zlib.error) as err:
+            raise MimicInputError(f"MIMIC-III file {path} is corrupt or truncated ({type(err).__name__}: {err}); "
+                                  "download it again") from None
 
 
 def check_folder(folder: Path, tables: dict[str, tuple[str, ...]] | None = None) -> dict[str, Path]:

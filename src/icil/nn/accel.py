@@ -26,7 +26,6 @@ import hashlib
 import os
 import shutil
 import sys
-import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -79,28 +78,27 @@ def _build() -> None:
     name = _extension_name()
     folder = _build_directory() / name
     folder.mkdir(exist_ok=True)
-    _clear_stale_lock(folder / "lock")
-    load_extension(name=name, sources=[str(SOURCE)], extra_cflags=CFLAGS, build_directory=str(folder),
-                   is_python_module=False, verbose=False)
+    with build_guard(folder):
+        load_extension(name=name, sources=[str(SOURCE)], extra_cflags=CFLAGS, build_directory=str(folder),
+                       is_python_module=False, verbose=False)
 
 
-STALE_LOCK_SECONDS = 120
-"""A build takes about 30 s: an older build lock was left by a build that was killed."""
+@contextlib.contextmanager
+def build_guard(folder: Path) -> Iterator[None]:
+    """Hold our lock on ``folder`` while torch builds or loads there. torch's own build lock is a plain
+    file that waits without end once a killed build left it; ours is an ``flock``, which the kernel
+    releases when its holder dies. So while we hold ours no live process builds here, and a torch lock
+    that exists was left by a killed build: it is removed at once, with a warning."""
+    import fcntl
 
-
-def _clear_stale_lock(lock: Path) -> None:
-    """torch's loader waits, without end, while its build lock exists; a killed build leaves one. Wait
-    for a live build to finish, and remove a lock older than :data:`STALE_LOCK_SECONDS`, with a warning."""
-    while lock.exists():
-        try:
-            age = time.time() - lock.stat().st_mtime
-        except FileNotFoundError:
-            return
-        if age > STALE_LOCK_SECONDS:
-            warnings.warn(f"icil: removing a stale build lock {lock} ({age:.0f} s old: a build was killed)", stacklevel=3)
-            lock.unlink(missing_ok=True)
-            return
-        time.sleep(1.0)
+    with open(folder / "icil.flock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)  # waits for a live build only
+        stale = folder / "lock"
+        if stale.exists():
+            warnings.warn(f"icil: removing a stale build lock {stale} (a build of our operators was killed)",
+                          stacklevel=3)
+            stale.unlink(missing_ok=True)
+        yield
 
 
 def _self_check() -> None:

@@ -18,11 +18,12 @@ from icil.nn import accel
 _stage_device = "cpu"
 
 
-def resolve_device(name: str) -> str:
+def resolve_device(name: str, local: bool = True) -> str:
     """``runtime.device`` as a torch device name (auto = ``cuda`` when torch sees a GPU, else ``cpu``);
-    it becomes this process's stage device (:func:`stage_provenance`)."""
+    it becomes this process's stage device (:func:`stage_provenance`). ``local=False``: ``name`` is
+    already resolved for the workers of a cluster (this machine may have no GPU)."""
     global _stage_device
-    _stage_device = _resolve(name)
+    _stage_device = _resolve(name) if local else name
     return _stage_device
 
 
