@@ -105,7 +105,7 @@ train:                      # appendix E.2, shared by every method
   network: {hidden: [64, 64], activation: elu}   # every network of every method, unless methods.<m>.networks names its role
   log_every: 100
   on_nonfinite: error       # or mark_failed: what a member with a non-finite or diverging loss does
-  divergence_factor: 1.0e+6 # diverging: a logged window's mean |loss| over this times the first window's; 0 = off
+  divergence_factor: 1.0e+6 # diverging: a logged window's mean |loss| over this times the initial loss (>= 1); 0 = off
 
 ebm:                        # stage `ebm`: energy model of the expert observations (appendix B)
   network: {hidden: [64, 64], activation: relu}

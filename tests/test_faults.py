@@ -201,7 +201,8 @@ def test_kill_9_of_a_stage_with_two_workers_leaves_no_process(workdir: Path) -> 
 
 def expert_stage(cwd: Path, out: str) -> subprocess.Popen:
     args = ["--env", "cartpole", "--out", out, "--table3", f"{out}.json", "--set", "tracking.enabled=false",
-            "--set", "experts.agents.cartpole.max_timesteps=200000", "--set", "experts.agents.cartpole.eval_every=200000"]
+            "--set", "experts.agents.cartpole.pretrained=null", "--set", "experts.agents.cartpole.max_timesteps=200000",
+            "--set", "experts.agents.cartpole.eval_every=200000"]
     return stage("experts", *args, cwd=cwd, background=True)
 
 

@@ -195,7 +195,7 @@ class TrainConfig:
     on_nonfinite: str = bounded("error", choices=("error", "mark_failed"),
                                 doc="a member whose loss is non-finite or diverges stops the run, or is marked failed")
     divergence_factor: float = bounded(1e6, ge=0.0, doc="a member diverges when a logged window's mean |loss| "
-                                       "exceeds this times its first window's (at least 1); 0 = off")
+                                       "exceeds this times its loss at iteration 0 (at least 1); 0 = off")
 
 
 @dataclass

@@ -95,9 +95,11 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
     logged: list[int] = []
     bar = tqdm(range(job.train.iterations), desc=f"train {job.env_name}/{job.method} [worker {position + 1}: {n} members]",
                disable=not job.progress, position=position, mininterval=2.0)
-    reference: np.ndarray | None = None  # [M] each member's first window's max(|mean loss|, 1)
+    reference: np.ndarray | None = None  # [M] each member's max(|loss|, 1) at iteration 0 (its initial weights)
     for it in bar:
         metrics = method.train_step(sampler.sample(), it)
+        if reference is None:
+            reference = np.maximum(np.abs(metrics["loss"].detach().double().cpu().numpy()), 1.0)
         terms = [k for k, v in metrics.items() if v.shape == metrics["loss"].shape]
         finite = torch.isfinite(torch.stack([metrics[k] for k in terms]))  # [terms, M]
         if not bool(finite.all()):
@@ -114,16 +116,14 @@ def train_members(job: TrainJob, position: int = 0) -> TrainResult:
             logged.append(it + 1)
             sums = {}
             level = np.abs(history["loss"][-1])
-            if reference is None:
-                reference = np.maximum(level, 1.0)
-            elif job.train.divergence_factor > 0:
-                diverged = (level > job.train.divergence_factor * reference) & (failed_at < 0)
+            if job.train.divergence_factor > 0:
+                diverged = (level > job.train.divergence_factor * reference) & np.isfinite(level) & (failed_at < 0)
                 if diverged.any():
                     i = int(np.flatnonzero(diverged)[0])
                     _member_failed(job, diverged, failed_at, it,
                                    f"a diverging loss (mean |loss| {level[i]:.3g} over the last {window} iterations, "
-                                   f"over train.divergence_factor {job.train.divergence_factor:g} x its first "
-                                   f"window's {reference[i]:.3g})")
+                                   f"over train.divergence_factor {job.train.divergence_factor:g} x its initial "
+                                   f"{reference[i]:.3g})")
             ok = failed_at < 0
             if ok.any():
                 bar.set_postfix(loss=f"{history['loss'][-1][ok].mean():.4f}")
