@@ -38,3 +38,4 @@ bench: install
 	python benchmarks/rollout_speed.py
 	python benchmarks/cnn_throughput.py
 	python benchmarks/mimic_memory.py
+	python benchmarks/ray_overhead.py

@@ -12,7 +12,7 @@ from icil.config import ConfigError
 from icil.data.pooled import pooled_observations
 from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
 from icil.seeding import member_seed
-from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, write_json
+from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, stage_name, write_json
 from icil.tracking import ChildRun, flatten, stage_run
 from icil.training import Member, MemberData
 
@@ -36,7 +36,7 @@ def main() -> None:
         try:
             fit = fit_parallel(pool, cfg, [m.seed for m in members], params.runtime, args.env, encoder)
         except (NonFiniteEnergyError, ConfigError, ClusterError) as err:
-            raise SystemExit(f"error: {err}") from None
+            raise SystemExit(f"error: stage {stage_name(f'ebm@{args.env}')}: {err}") from None
         history, diag = fit.history, fit.diagnostics
         summary = {k: float(np.mean(v)) for k, v in diag.items()}
         with atomic_dir(Path(args.out)) as tmp:

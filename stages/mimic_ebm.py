@@ -11,7 +11,7 @@ from icil.cluster import ClusterError
 from icil.data.pooled import PooledVectors
 from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
 from icil.mimic.experiment import ENV, members, pooled_rows
-from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, write_json
+from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, stage_name, write_json
 from icil.tracking import ChildRun, flatten, stage_run
 
 
@@ -32,7 +32,7 @@ def main() -> None:
         try:
             fit = fit_parallel(PooledVectors(data, counts), cfg, [m.seed for m in group], params.runtime, ENV)
         except (NonFiniteEnergyError, ClusterError) as err:
-            raise SystemExit(f"error: {err}") from None
+            raise SystemExit(f"error: stage {stage_name('mimic_ebm')}: {err}") from None
         summary = {k: float(np.mean(v)) for k, v in fit.diagnostics.items()}
         with atomic_dir(Path(args.out)) as tmp:
             save_energy(tmp / "model.pt", ENV, group, cfg, demos.obs_dim, fit.state_dict)

@@ -16,12 +16,14 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
-LONGEST_FIRST = ("test_pipeline.py",)  # with `pytest -n`, the end-to-end module runs beside the rest, not after
+LONGEST_FIRST = ("test_pipeline.py", "test_pipeline_images_and_mimic.py")
+"""With `pytest -n`, the end-to-end modules start first, beside the rest, not after them."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The longest module first (a stable sort), so that xdist's first worker starts on it."""
-    items.sort(key=lambda item: item.path.name not in LONGEST_FIRST)
+    items.sort(key=lambda item: LONGEST_FIRST.index(item.path.name) if item.path.name in LONGEST_FIRST
+               else len(LONGEST_FIRST))
 
 
 @pytest.fixture(scope="session")

@@ -87,7 +87,7 @@ def test_worker_split_does_not_change_results(cartpole_demos: Path) -> None:
     pool = member_data(cartpole_demos, MEMBERS)
     seeds = [m.seed for m in MEMBERS]
     cfg = EBMConfig(iterations=10, langevin_steps=5, buffer_size=200)
-    single, split = fit_members(pool, cfg, seeds), fit_parallel(pool, cfg, seeds, RuntimeConfig(workers=2, progress=False))
+    single, split = fit_members(pool, cfg, seeds), fit_parallel(pool, cfg, seeds, RuntimeConfig(workers=2, progress=False, device="cpu"))
     for key, value in single.state_dict.items():
         assert torch.equal(value, split.state_dict[key]), key
     for key, value in single.diagnostics.items():
@@ -178,6 +178,6 @@ def test_each_worker_draws_its_own_labelled_progress_bar(cartpole_demos: Path, c
     """Two workers' bars carry their worker number and member count (each on a line of its own)."""
     pool = member_data(cartpole_demos, MEMBERS)
     fit_parallel(pool, EBMConfig(iterations=3, langevin_steps=2, buffer_size=50), [m.seed for m in MEMBERS],
-                 RuntimeConfig(workers=2, progress=True), "cartpole")
+                 RuntimeConfig(workers=2, progress=True, device="cpu"), "cartpole")
     err = capfd.readouterr().err
     assert "ebm cartpole [worker 1: 2 members]" in err and "ebm cartpole [worker 2: 2 members]" in err

@@ -276,6 +276,22 @@ def test_a_crafted_atari_checkpoint_runs_no_code_when_training_resumes(tmp_path:
     assert not marker.exists()
 
 
+def test_crafted_checkpoints_and_energy_models_run_no_code(tmp_path: Path) -> None:
+    """model.pt and energy model files are read with torch's weights-only loader: a pickled payload in
+    them is refused, naming the file, and never runs."""
+    from icil.ebm import load_energy
+    from icil.training import load_checkpoint
+
+    marker = tmp_path / "payload-ran"
+    crafted = tmp_path / "model.pt"
+    torch.save({"format_version": 2, "state_dict": Payload(marker)}, crafted)
+    with pytest.raises(ValueError, match=re.escape(str(crafted))):
+        load_checkpoint(crafted)
+    with pytest.raises(ValueError, match=re.escape(str(crafted))):
+        load_energy(crafted, [1])
+    assert not marker.exists()
+
+
 # --------------------------------------------------------------------------- non-finite and diverging values
 
 
@@ -297,7 +313,7 @@ def test_a_diverging_energy_model_stops_and_writes_nothing(workdir: Path) -> Non
     result = stage("ebm", "--env", "cartpole", "--demos", "demos.npz", "--out", "ebm", "--diagnostics", "ebm.json",
                    "--set", "ebm.learning_rate=1e4", "--set", "ebm.grad_clip=0", "--set", "tracking.enabled=false",
                    cwd=workdir)
-    assert result.returncode != 0 and "ebm cartpole: the energy model of the member with seed" in result.stderr
+    assert result.returncode != 0 and "stage ebm@cartpole: ebm cartpole: the energy model of the member with seed" in result.stderr
     assert not (workdir / "ebm").exists() and not (workdir / "ebm.json").exists()
 
 

@@ -1,5 +1,8 @@
-"""End to end: `dvc repro` of every stage on the tiny profile, in a temporary git repository,
-with real SB3 experts, real DVC and a real MLflow store; then a no-op repro and a one-key change."""
+"""End to end: `dvc repro` of the control tasks' stages (experts to report, every study) on the tiny
+profile, in a temporary git repository, with real SB3 experts, real DVC and a real MLflow store; then
+a no-op repro, a one-key change, a fresh clone, a bad key, experiments and a queued sweep. The image
+task's and MIMIC's stages run in ``test_pipeline_images_and_mimic.py`` (beside this one under xdist):
+together the two run every stage of dvc.yaml."""
 
 from __future__ import annotations
 
@@ -19,6 +22,10 @@ from pipeline_utils import dvc, make_repo, run, stage_env
 pytestmark = pytest.mark.slow
 
 
+CONTROL = ("report", "cross_machine")
+"""The stages whose ancestors are every control-task stage (the grid, the ablation, noise and set-up studies)."""
+
+
 def ran_stages(output: str) -> set[str]:
     return set(re.findall(r"Running stage '([^']+)'", output))
 
@@ -26,26 +33,27 @@ def ran_stages(output: str) -> set[str]:
 @pytest.fixture(scope="module")
 def repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     root = make_repo(tmp_path_factory.mktemp("pipeline"))
-    return root, dvc("repro", cwd=root, timeout=2400)  # about 15 min on a 2-core machine
+    return root, dvc("repro", *CONTROL, cwd=root, timeout=2400)  # about 15 min on a 2-core machine
 
 
-def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
+def control_stages(params) -> set[str]:
+    """The names of every control-task stage for ``params``."""
+    envs, methods, studies = list(params.grid.envs), list(params.grid.methods), params.studies
+    return ({f"{s}@{e}" for s in ("experts", "demos", "ebm") for e in envs}
+            | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods}
+            | {f"ablation_{s}@{m}" for s in ("train", "evaluate") for m in studies.ablation_methods}
+            | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
+            | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
+               for m in studies.noise_methods}
+            | {n for kind in ("data", "train", "evaluate") for n in study_stages(params.studies.setup, kind)}
+            | {"report", "cross_machine"})
+
+
+def test_full_repro_runs_every_control_task_stage(repo: tuple[Path, str]) -> None:
     root, output = repo
     params = OmegaConf.load(root / "params.yaml")
-    envs, methods, studies = list(params.grid.envs), list(params.grid.methods), params.studies
-    expected = ({f"{s}@{e}" for s in ("experts", "demos", "ebm") for e in envs}
-                | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods}
-                | {f"ablation_{s}@{m}" for s in ("train", "evaluate") for m in studies.ablation_methods}
-                | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
-                | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
-                   for m in studies.noise_methods}
-                | {n for kind in ("data", "train", "evaluate") for n in study_stages(params.studies.setup, kind)}
-                | {"report", "cross_machine", "mimic_synthetic", "mimic_extract", "mimic_ebm", "mimic_report"}
-                | {f"mimic_{s}@{m}" for s in ("train", "evaluate") for m in params.mimic.methods}
-                | {f"atari_{s}@{t}" for s in ("experts", "demos", "ebm", "report") for t in params.atari.tasks}
-                | {f"atari_{s}@{t}-{m}" for s in ("train", "evaluate") for t in params.atari.tasks
-                   for m in params.atari.methods})
-    assert ran_stages(output) == expected
+    envs, methods = list(params.grid.envs), list(params.grid.methods)
+    assert ran_stages(output) == control_stages(params)
     for name in ("figure3_scaled_test_return.png", "figure5_ablation.png", "figure6_train_vs_test.png",
                  "figure7_noise_size.png", "figure_setup_study.png", "table3.md", "summary.md",
                  "ebm_diagnostics.md", "setup_study.md", "claims.md", "cross_machine.md", "metrics.json"):
@@ -58,12 +66,6 @@ def test_full_repro_runs_every_stage(repo: tuple[Path, str]) -> None:
     slice_metrics = OmegaConf.load(root / "metrics/cartpole/bc.json")
     assert set(slice_metrics) == {"test_return", "train_return", "test_action_match"}
     assert len(pd.read_csv(root / "reports/summary.csv")) >= len(envs) * len(methods) * len(params.grid.n_traj)
-    beamrider = pd.read_csv(root / "results/atari/beamrider/eval/icil.csv")
-    assert set(beamrider.split) == {"test", "train"} and len(beamrider) == 2 * params.grid.repetitions
-    assert beamrider.mean_return.notna().all() and beamrider.action_match.between(0, 1).all()
-    assert "profile `tiny`" in (root / "reports/beamrider.md").read_text()
-    mimic = (root / "reports/mimic_table.md").read_text()
-    assert "SYNTHETIC" in mimic and "ICIL (paper)" in mimic and "0.855" in mimic
 
 
 def study_stages(study, kind: str) -> set[str]:
@@ -124,7 +126,7 @@ def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: 
     run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "results"], root)
     clone = tmp_path / "clone"
     run(["git", "clone", "-q", str(root), str(clone)], tmp_path)
-    assert "Data and pipelines are up to date" in dvc("repro", "--dry", "--allow-missing", cwd=clone)
+    assert "Data and pipelines are up to date" in dvc("repro", "--dry", "--allow-missing", *CONTROL, cwd=clone)
     params = clone / "params.yaml"
     params.write_text(params.read_text().replace("n_boot: 100", "n_boot: 50"))
     assert "modified:           report" in dvc("status", "report", cwd=clone)
@@ -137,19 +139,19 @@ def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: 
 
 def test_second_repro_does_nothing_and_one_key_reruns_only_what_depends_on_it(repo: tuple[Path, str]) -> None:
     root, _ = repo
-    assert ran_stages(dvc("repro", cwd=root)) == set()
+    assert ran_stages(dvc("repro", *CONTROL, cwd=root)) == set()
     params = root / "params.yaml"
     p = OmegaConf.load(params)
     p.methods.bc_irm.irm.penalty_weight = 20.0  # one method's key: only its slices and the report re-run
     OmegaConf.save(p, params)
-    changed = ran_stages(dvc("repro", cwd=root, timeout=1800))
+    changed = ran_stages(dvc("repro", *CONTROL, cwd=root, timeout=1800))
     assert changed == ({f"{stage}@{e}-bc_irm" for stage in ("train", "evaluate") for e in p.grid.envs}
                        | {"report"})
     diff = dvc("metrics", "diff", cwd=root)  # against the commit of the fresh-clone test
     assert "bc_irm.json" in diff and "metrics/cartpole/bc.json" not in diff
     # a runtime-only setting changes no result, so nothing re-runs
     params.write_text(params.read_text().replace("workers: 1", "workers: 2"))
-    assert ran_stages(dvc("repro", cwd=root)) == set()
+    assert ran_stages(dvc("repro", *CONTROL, cwd=root)) == set()
 
 
 def test_a_bad_key_stops_the_stage_and_loses_no_output(repo: tuple[Path, str]) -> None:

@@ -282,11 +282,12 @@ SAFE_GLOBALS = frozenset({
     ("gymnasium.spaces.box", "Box"), ("gymnasium.spaces.discrete", "Discrete"),
     ("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"),
     ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
-    ("collections", "OrderedDict"),
+    ("collections", "OrderedDict"), ("collections", "deque"),
     ("torch.nn.modules.activation", "ReLU"), ("torch.nn.modules.activation", "Tanh"),
 })
-"""What an expert's files may hold: arrays, spaces, normalisation statistics. Unpickling anything else
-could run code that a crafted file carries, so it is refused."""
+"""What an expert's files may hold: arrays, spaces, normalisation statistics, the episode statistics of a
+training checkpoint (deques of plain dicts). Unpickling anything else could run code that a crafted
+file carries, so it is refused."""
 
 
 class _SafeUnpickler(pickle.Unpickler):
@@ -302,7 +303,7 @@ def safe_unpickle(handle: Any) -> Any:
 
 
 UNPICKLED_DATA = ("observation_space", "action_space", "_last_obs", "_last_episode_starts", "_last_original_obs",
-                  "policy_kwargs")
+                  "policy_kwargs", "ep_info_buffer", "ep_success_buffer")
 """Entries of an SB3 zip's ``data`` that are read with :func:`safe_unpickle`."""
 TRAINING_ONLY_DATA = ("learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule", "train_freq",
                       "rollout_buffer_class", "replay_buffer_class", "rollout_buffer_kwargs", "replay_buffer_kwargs",

@@ -31,6 +31,7 @@ studies:
   ablation_methods: [icil_no_inv]
   noise_n_traj: 1
   noise_sizes: [3, 6]
+  noise_methods: [edm, icil]    # EDM's only stage path; ICIL for the study's claims
   setup:                    # both machines, one set-up, on CartPole (the switch stages are the same scripts)
     envs: [cartpole]
     compared: [released]
