@@ -45,7 +45,7 @@ def test_bad_rounds_is_refused() -> None:
 
 def test_icil_ratio_is_against_the_released_update_timed_in_the_same_run() -> None:
     result = subprocess.run(
-        [sys.executable, str(BENCHMARKS / "train_throughput.py"), "--methods", "icil", "--iterations", "2",
+        [sys.executable, str(BENCHMARKS / "train_throughput.py"), "--methods", "icil", "--iterations", "20",
          "--sequential-sample", "1", "--rounds", "1", "--icil-iterations", "20", "--workers", "1"],
         capture_output=True, text=True, timeout=600, check=True)
     ours = float(re.search(r"^icil_member_iterations_per_s: ([0-9.]+)$", result.stdout, re.M).group(1))
