@@ -20,7 +20,7 @@ from icil.training import Member, MemberData
 def main() -> None:
     args = parse_args("Fit the energy model of every member's demonstrations.", "env", "demos", "out",
                       "diagnostics")
-    params = setup(args.params, args.set, profile=args.profile)
+    params = setup(args.params, args.set, profile=args.profile, cluster=True)
     cfg = params.ebm
     demos = load_demos(Path(args.demos))
     encoder = params.env(args.env).encoder

@@ -65,7 +65,7 @@ def results_table(env: str, method: str, ckpt, keys: list, results: list, splits
 def main() -> None:
     args = parse_args("Evaluate every member of one (task, method) slice.", "env", "method", "model", "experts",
                       "table3", "out", setups=True, optional=("metrics",))
-    params = setup(args.params, args.set, args.setup, args.profile)
+    params = setup(args.params, args.set, args.setup, args.profile, cluster=True)
     gym_id = params.env(args.env).gym_id
     spec = params.spurious
     try:

@@ -17,7 +17,7 @@ from icil.tracking import ChildRun, flatten, stage_run
 
 def main() -> None:
     args = parse_args("Fit the energy model of the MIMIC training demonstrations.", "demos", "out")
-    params = setup(args.params, args.set)
+    params = setup(args.params, args.set, cluster=True)
     cfg = params.ebm_mimic
     demos = load_demos(Path(args.demos))
     group = members(demos, params.mimic.repetitions, params.grid.seed)

@@ -17,7 +17,7 @@ from icil.training import NonFiniteLossError, TrainJob, save_checkpoint, train_p
 
 def main() -> None:
     args = parse_args("Train every repetition of one method on MIMIC.", "method", "demos", "ebm", "out")
-    params = setup(args.params, args.set)
+    params = setup(args.params, args.set, cluster=True)
     method_cfg = params.method(args.method)
     demos_path = Path(args.demos)
     demos = load_demos(demos_path)

@@ -35,7 +35,7 @@ from icil.training import Member, NonFiniteLossError, TrainJob, save_checkpoint,
 def main() -> None:
     args = parse_args("Train every member of one (task, method) slice.", "env", "method", "demos", "ebm", "out",
                       "summary", "curves")
-    params = setup(args.params, args.set, profile=args.profile)
+    params = setup(args.params, args.set, profile=args.profile, cluster=True)
     method_cfg = params.method(args.method)
     demos_path = Path(args.demos)
     try:

@@ -77,19 +77,21 @@ def parse_args(description: str, *flags: str, argv: list[str] | None = None, set
 
 
 def setup(params_path: str, overrides: list[str] | None = None, setup_name: str | None = None,
-          profile: str | None = None) -> Params:
+          profile: str | None = None, cluster: bool = False) -> Params:
     """Validate the params file (with ``overrides``) and apply the runtime settings: threads, the
-    device (``runtime.device`` becomes ``cpu`` or ``cuda``; with ``runtime.executor: ray``, the cluster's,
-    after :func:`icil.cluster.connect` checked it) and the operators (``runtime.operators``,
+    device (``runtime.device`` becomes ``cpu`` or ``cuda``; with ``runtime.executor: ray``, for a stage
+    whose member groups go to the cluster (``cluster``), the cluster's, after :func:`icil.cluster.connect`
+    checked it; other stages run here) and the operators (``runtime.operators``,
     or the environment variable ICIL_OPERATORS where set; our CPU operators are built and checked
     once here, see :mod:`icil.nn.accel`); ``setup_name`` applies a set-up of the set-up study and
     ``profile`` a profile of the Atari experiment. Exit naming the key on a bad value."""
     try:
         params = load_params(params_path, overrides, setup_name, profile)
         accel.configure(os.environ.get(accel.ENV_VAR) or params.runtime.operators)
-        if params.runtime.executor == "ray":
+        if params.runtime.executor == "ray" and cluster:
             params.runtime.device = resolve_device(connect(params.runtime), local=False)
         else:
+            params.runtime.executor = "local"
             params.runtime.device = resolve_device(params.runtime.device)
     except (ConfigError, accel.OperatorsUnavailable, ClusterError) as err:
         raise SystemExit(f"error: {err}") from None
