@@ -25,7 +25,8 @@ def _umask() -> int:
     return mask
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this machine."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -52,7 +53,7 @@ def sweep_stale(out: Path) -> list[Path]:
     for kind in ("tmp", "old"):
         for leftover in out.parent.glob(f".{glob.escape(out.name)}.*.*.{kind}"):
             pid = leftover.name[len(out.name) + 2:].split(".", 1)[0]
-            if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            if pid.isdigit() and int(pid) != os.getpid() and not process_alive(int(pid)):
                 _remove(leftover)
                 removed.append(leftover)
     return removed

@@ -24,6 +24,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from icil.atomic import process_alive
+
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 # A tracking server that does not answer must cost seconds, not minutes of retries.
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
@@ -312,18 +314,8 @@ def mark_dead_runs_killed(client: Any, prefix: str) -> None:
         tags = run.data.tags
         if tags.get("run.host") != host or not tags.get("run.pid", "").isdigit():
             continue
-        if not _process_alive(int(tags["run.pid"])):
+        if not process_alive(int(tags["run.pid"])):
             client.set_terminated(run.info.run_id, status="KILLED")
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _terminate(tracker: _Guarded, client: Any, run_id: str, status: str) -> None:
