@@ -8,6 +8,7 @@ from pathlib import Path
 from icil import figures
 from icil.envs.registry import task_info
 from icil.results import read_csvs
+from icil.stats import Boot
 from icil.stage import atomic_write_text, parse_args, read_json, repo_root, setup
 from icil.tracking import stage_run
 
@@ -18,10 +19,11 @@ def main() -> None:
     profile, atari = args.profile, params.env(args.env).atari
     results, out = Path(args.results), Path(args.out)
     df = read_csvs([results / "eval" / f"{m}.csv" for m in params.atari.methods])
-    boot = {"n_boot": params.report.n_boot, "confidence": params.report.confidence, "seed": params.report.seed}
+    rep = params.report
+    boot = Boot(rep.n_boot, rep.confidence, rep.seed)
     label = figures.env_label(args.env)
     figure = out / f"figure_{args.env}.png"
-    figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, **boot)
+    figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, boot)
     frame = (atari.frame_stack, atari.screen_size, atari.screen_size)
     t3 = read_json(results / "table3.json", "Table 3 measurements")
     n_members = len(params.grid.n_traj) * params.grid.repetitions
@@ -32,7 +34,7 @@ def main() -> None:
             f"{atari.test_angle}; the expert plays the unturned frames.\n\n"
             "## Table 3 row\n\n" + figures.table3_markdown([figures.table3_markdown_row(t3, "x".join(map(str, frame)),
                                                                 task_info(t3["gym_id"]).n_actions)]) + "\n"
-            "## Scaled return in the test environment\n\n" + figures.summary_markdown(df, **boot) + "\n"
+            "## Scaled return in the test environment\n\n" + figures.summary_markdown(df, boot) + "\n"
             f"![{label}]({figure.name})\n")
     atomic_write_text(out / f"{args.env}.md", text)
     with stage_run(params.tracking.enabled, repo_root(), "atari_report", f"atari_report@{args.env}",

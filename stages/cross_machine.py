@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from icil import claims, setup_study
+from icil import setup_study
+from icil.stats import Boot
 from icil.stage import atomic_write_text, parse_args, repo_root, setup, write_json
 from icil.tracking import stage_run
 
@@ -17,7 +18,7 @@ def main() -> None:
         raise SystemExit("error: params.yaml key 'studies.setup.machines': the comparison needs two machines, "
                          f"got {study.machines}")
     machines = (study.reference_machine, next(m for m in study.machines if m != study.reference_machine))
-    boot = claims.Boot(cfg.n_boot, cfg.confidence, cfg.seed)
+    boot = Boot(cfg.n_boot, cfg.confidence, cfg.seed)
     setups = [*study.compared, *study.switches]
     tables = {m: setup_study.read_study(Path(args.setups), m, study) for m in machines}
     cells = setup_study.compare_machines(tables[machines[0]], tables[machines[1]], boot)

@@ -11,10 +11,9 @@ from icil.cluster import ClusterError
 from icil.config import ConfigError
 from icil.data.pooled import pooled_observations
 from icil.ebm import NonFiniteEnergyError, fit_parallel, save_energy
-from icil.seeding import member_seed
-from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, stage_name, write_json
+from icil.stage import atomic_dir, grid_members, load_demos, parse_args, repo_root, setup, stage_name, write_json
 from icil.tracking import ChildRun, flatten, stage_run
-from icil.training import Member, MemberData
+from icil.training import MemberData
 
 
 def main() -> None:
@@ -24,10 +23,7 @@ def main() -> None:
     cfg = params.ebm
     demos = load_demos(Path(args.demos))
     encoder = params.env(args.env).encoder
-    grid = params.grid
-    members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
-               for r in range(grid.repetitions)]
-    stride = params.demos.trajectories_per_env // grid.repetitions
+    members, stride = grid_members(params, args.env)
     pool = pooled_observations(MemberData.from_demos(demos, members, stride))
     tags = {"env": args.env}
     with stage_run(params.tracking.enabled, repo_root(), "ebm", f"ebm@{args.env}", tags,

@@ -10,6 +10,7 @@ import pandas as pd
 from icil.figures import method_label
 from icil.mimic.datacard import render
 from icil.mimic.experiment import METRICS, table_markdown
+from icil.stats import Boot
 from icil.stage import atomic_write_text, read_json, repo_root, setup, write_json
 from icil.tracking import stage_run
 
@@ -31,8 +32,8 @@ def main() -> None:
     results = pd.concat([pd.read_csv(p) for p in paths], ignore_index=True)
     rep = params.report
     labels = {m: method_label(m) for m in results.method.unique()}
-    table = table_markdown(results, card["synthetic"], params.mimic.paper_icil, rep.n_boot, rep.confidence,
-                           rep.seed, labels)
+    table = table_markdown(results, card["synthetic"], params.mimic.paper_icil, Boot(rep.n_boot, rep.confidence, rep.seed),
+                           labels)
     out = Path(args.out)
     atomic_write_text(out / "mimic_table.md", table)
     atomic_write_text(out / "mimic_datacard.md", render(card))

@@ -9,10 +9,9 @@ import pandas as pd
 
 from icil.methods.base import TaskSpec
 from icil.mimic.experiment import ENV, members
-from icil.cluster import ClusterError
-from icil.stage import atomic_dir, check_members_trained, load_demos, parse_args, repo_root, setup, stage_name
+from icil.stage import atomic_dir, load_demos, parse_args, repo_root, setup, stage_name, train_slice
 from icil.tracking import flatten, stage_run, training_children
-from icil.training import NonFiniteLossError, TrainJob, save_checkpoint, train_parallel
+from icil.training import TrainJob, save_checkpoint
 
 
 def main() -> None:
@@ -30,12 +29,7 @@ def main() -> None:
     with stage_run(params.tracking.enabled, repo_root(), "mimic_train", f"mimic_train@{args.method}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"mimic_train": params.mimic_train, "method": method_cfg, "n_members": len(group)}))
-        stage = stage_name(f"mimic_train@{args.method}")
-        try:
-            result = train_parallel(job, params.runtime)
-        except (NonFiniteLossError, ClusterError) as err:
-            raise SystemExit(f"error: stage {stage}: {err}") from None
-        check_members_trained(stage, group, result.failed, result.failed_at)
+        result = train_slice(stage_name(f"mimic_train@{args.method}"), job, params)
         table = pd.DataFrame({
             "env": ENV, "method": args.method, "dataset": dataset, "n_traj": [m.n_traj for m in group],
             "repetition": [m.repetition for m in group], "seed": [m.seed for m in group],

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from icil import claims, figures, plot_data, setup_study
+from icil.stats import Boot
 from icil.envs.registry import task_info
 from icil.results import read_csvs
 from icil.stage import (
@@ -77,35 +78,35 @@ def main() -> None:
                       "out")
     params = setup(args.params, args.set)
     cfg, grid, studies = params.report, params.grid, params.studies
-    boot = {"n_boot": cfg.n_boot, "confidence": cfg.confidence, "seed": cfg.seed}
+    boot = Boot(cfg.n_boot, cfg.confidence, cfg.seed)
     evals = Path(args.eval)
     df = read_csvs([evals / env / f"{m}.csv" for env in grid.envs for m in grid.methods])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    figures.plot_scaled_return_vs_ntraj(df, out / "figure3_scaled_test_return.png", **boot)
-    figures.plot_train_vs_test(df, out / "figure6_train_vs_test.png", cfg.figure6_env, cfg.figure6_methods, **boot)
+    figures.plot_scaled_return_vs_ntraj(df, out / "figure3_scaled_test_return.png", boot)
+    figures.plot_train_vs_test(df, out / "figure6_train_vs_test.png", cfg.figure6_env, cfg.figure6_methods, boot)
     ablation = ["icil", *studies.ablation_methods, "bc"]
     ablation_df = read_csvs([evals / studies.ablation_env / f"{m}.csv" for m in studies.ablation_methods])
     with_ablation = pd.concat([df, ablation_df], ignore_index=True)
-    figures.plot_ablation(with_ablation, out / "figure5_ablation.png", studies.ablation_env, ablation, **boot)
+    figures.plot_ablation(with_ablation, out / "figure5_ablation.png", studies.ablation_env, ablation, boot)
     noise_df = read_csvs([Path(args.noise) / str(n) / "eval" / f"{m}.csv"
                           for n in studies.noise_sizes for m in studies.noise_methods])
-    figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", **boot)
+    figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", boot)
     atomic_write_text(out / "table3.md", "# Table 3: environments, demonstrators and random policies\n\n"
                       + figures.table3_markdown(table3_rows(Path(args.table3), grid.envs)) + "\n")
     n_traj = studies.noise_n_traj
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
-                      + figures.summary_markdown(with_ablation, **boot)
+                      + figures.summary_markdown(with_ablation, boot)
                       + f"\n\n### Noise size ({figures.env_label(studies.noise_env)}, N_traj = {n_traj}, Figure 7)\n\n"
-                      + figures.noise_markdown(noise_df, **boot)
-                      + "\n\n## Every method against ICIL\n\n" + figures.comparison_markdown(df, "icil", **boot) + "\n")
+                      + figures.noise_markdown(noise_df, boot)
+                      + "\n\n## Every method against ICIL\n\n" + figures.comparison_markdown(df, "icil", boot) + "\n")
     atomic_write_text(out / "ebm_diagnostics.md", "# Energy models of the expert observations\n\n"
                       "Mean energy over every member (lower = more expert-like).\n\n"
                       + figures.ebm_markdown(ebm_rows(Path(args.ebm), grid.envs))
                       + "\n\n## What the energy term can teach ICIL\n\n"
                       + figures.energy_term_markdown(energy_term_rows(
                           Path(args.train), grid.envs, ["icil", *studies.ablation_methods], with_ablation)) + "\n")
-    study, intervals = studies.setup, claims.Boot(**boot)
+    study, intervals = studies.setup, boot
     setups = [*study.compared, *study.switches]
     study_df = setup_study.read_study(Path(args.setups), study.reference_machine, study)
     setup_study.plot_study(study_df, out / "figure_setup_study.png", setups, intervals)
@@ -120,14 +121,14 @@ def main() -> None:
                       f"percentile bootstrap ({cfg.n_boot} resamples), members pooled over N_traj and paired by "
                       "(N_traj, repetition); see `src/icil/claims.py` for each test.\n\n"
                       + claims.verdicts_markdown(verdicts, figures.env_label))
-    plots = {"figure3.csv": plot_data.figure3(df, **boot),
-             "figure5.csv": plot_data.figure5(with_ablation, studies.ablation_env, ablation, **boot),
-             "figure6.csv": plot_data.figure6(df, cfg.figure6_env, cfg.figure6_methods, **boot),
-             "figure7.csv": plot_data.figure7(noise_df, **boot)}
+    plots = {"figure3.csv": plot_data.figure3(df, boot),
+             "figure5.csv": plot_data.figure5(with_ablation, studies.ablation_env, ablation, boot),
+             "figure6.csv": plot_data.figure6(df, cfg.figure6_env, cfg.figure6_methods, boot),
+             "figure7.csv": plot_data.figure7(noise_df, boot)}
     for name, table in plots.items():
         atomic_write_text(out / "plots" / name, table.to_csv(index=False))
-    write_json(out / "metrics.json", figures.summary_metrics(df, **boot))
-    atomic_write_text(out / "summary.csv", figures.summary_table(with_ablation, **boot).to_csv(index=False))
+    write_json(out / "metrics.json", figures.summary_metrics(df, boot))
+    atomic_write_text(out / "summary.csv", figures.summary_table(with_ablation, boot).to_csv(index=False))
     with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},
                    params.tracking.experiment_prefix) as tracker:
         for name in OUTPUTS:

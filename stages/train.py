@@ -10,26 +10,25 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from icil.data import demos as demo_io
 from icil.envs.registry import task_info
 from icil.methods.base import TaskSpec
 from icil.model_artifact import CONFIG, model_config
 from icil.results import curves_table
-from icil.seeding import member_seed
-from icil.cluster import ClusterError
 from icil.stage import (
     atomic_dir,
     atomic_write_text,
-    check_members_trained,
+    grid_members,
+    load_demos,
     parse_args,
     provenance_columns,
     repo_root,
     setup,
     stage_name,
+    train_slice,
     write_json,
 )
-from icil.tracking import ChildRun, file_digest, flatten, stage_run
-from icil.training import Member, NonFiniteLossError, TrainJob, save_checkpoint, train_parallel
+from icil.tracking import file_digest, flatten, stage_run, training_children
+from icil.training import TrainJob, save_checkpoint
 
 
 def main() -> None:
@@ -38,29 +37,19 @@ def main() -> None:
     params = setup(args.params, args.set, profile=args.profile, cluster=True)
     method_cfg = params.method(args.method)
     demos_path = Path(args.demos)
-    try:
-        demos = demo_io.load(demos_path)
-    except demo_io.DemoFormatError as err:
-        raise SystemExit(f"error: {err}") from None
+    demos = load_demos(demos_path)
     env_cfg = params.env(args.env)
     task = TaskSpec(demos.obs_shape, task_info(demos.meta["gym_id"]).n_actions, demos.n_envs,
                     env_cfg.encoder, env_cfg.decoder, args.env)
-    grid = params.grid
-    members = [Member(n, r, member_seed(grid.seed, args.env, n, r)) for n in grid.n_traj
-               for r in range(grid.repetitions)]
+    members, stride = grid_members(params, args.env)
     job = TrainJob(params.method_kind(args.method), method_cfg, task, params.train, demos_path, members,
-                   params.demos.trajectories_per_env // grid.repetitions, args.env, params.runtime.progress,
+                   stride, args.env, params.runtime.progress,
                    params.runtime.torch_threads, Path(args.ebm) / "model.pt", params.runtime.device)
     tags = {"env": args.env, "method": args.method}
     with stage_run(params.tracking.enabled, repo_root(), "train", f"train@{args.env}-{args.method}", tags,
                    params.tracking.experiment_prefix) as tracker:
         tracker.log_params(flatten({"train": params.train, "method": method_cfg, "n_members": len(members)}))
-        stage = stage_name(f"train@{args.env}-{args.method}")
-        try:
-            result = train_parallel(job, params.runtime)
-        except (NonFiniteLossError, ClusterError) as err:
-            raise SystemExit(f"error: stage {stage}: {err}") from None
-        check_members_trained(stage, members, result.failed, result.failed_at)
+        result = train_slice(stage_name(f"train@{args.env}-{args.method}"), job, params)
         table = pd.DataFrame({
             "env": args.env, "method": args.method,
             "n_traj": [m.n_traj for m in members], "repetition": [m.repetition for m in members],
@@ -83,14 +72,9 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:  # model.json beside model.pt in the run's artifacts only
             write_json(Path(tmp) / CONFIG, model_config(params.method_kind(args.method), method_cfg, params.train))
             tracker.log_artifact(Path(tmp) / CONFIG, "model")
-        tracker.log_children([
-            ChildRun(f"n{m.n_traj}-r{m.repetition}",
-                     {**tags, "n_traj": str(m.n_traj), "repetition": str(m.repetition), "seed": str(m.seed),
-                      "failed": str(bool(result.failed[i])).lower()},
-                     {"n_traj": m.n_traj, "repetition": m.repetition, "seed": m.seed},
-                     {f"final_{k}": float(v[-1, i]) for k, v in result.history.items()},
-                     {k: (result.iterations, v[:, i]) for k, v in result.history.items()})
-            for i, m in enumerate(members)])
+        tracker.log_children(training_children(lambda m: f"n{m.n_traj}-r{m.repetition}", tags, members,
+                                               ("n_traj", "repetition", "seed"), result.history, result.iterations,
+                                               result.failed))
     print(f"train {args.env}/{args.method}: {len(members)} members in {result.wall_seconds:.1f} s, "
           f"{int(result.failed.sum())} failed")
 

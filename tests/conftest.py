@@ -15,6 +15,8 @@ os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 torch.set_num_threads(1)
 
+import example_method  # noqa: E402,F401  (registers docs/extending.md's example method for every test)
+
 REPO = Path(__file__).resolve().parents[1]
 LONGEST_FIRST = ("test_pipeline.py", "test_pipeline_images_and_mimic.py")
 """With `pytest -n`, the end-to-end modules start first, beside the rest, not after them."""

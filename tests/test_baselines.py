@@ -67,7 +67,7 @@ def test_rcal_risk_is_cross_entropy_plus_l1_of_implied_rewards() -> None:
         ce = F.cross_entropy(q.transpose(1, 2), actions, reduction="none")
         reward = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1) - 0.9 * q_next.max(-1).values
         expected = (ce + 0.5 * reward.abs()).reshape(3, 2, 8).mean(-1)
-        torch.testing.assert_close(method.env_risks(batch, None), expected)
+        torch.testing.assert_close(method.env_risks(batch, None, None), expected)
 
 
 def test_rcal_recovers_the_expert_action_distribution() -> None:
@@ -117,8 +117,7 @@ def test_valuedice_recovers_a_deterministic_expert(name: str) -> None:
 
 
 def actor_gradients(method: ValueDICE, batch: Batch) -> list[torch.Tensor | None]:
-    method._gumbel_noise = method.gumbel_noise((2, 2 * batch.obs.shape[2], method.task.n_actions))
-    risks = method.env_risks(batch, None)
+    risks = method.env_risks(batch, None, method.risk_draws(batch))
     return list(torch.autograd.grad(risks.sum(), list(method.actor.parameters()), allow_unused=True))
 
 

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from icil import figures
-from icil.stats import bootstrap_ci, paired_differences, summarise
+from icil.stats import Boot, bootstrap_ci, paired_differences, summarise
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 N_BOOT = 500
@@ -118,19 +118,19 @@ def _assert_png(path: Path) -> None:
 
 def test_plot_scaled_return_vs_ntraj(df: pd.DataFrame, tmp_path: Path) -> None:
     path = tmp_path / "figs" / "figure3.png"
-    figures.plot_scaled_return_vs_ntraj(df, path, N_BOOT, 0.95, seed=0)
+    figures.plot_scaled_return_vs_ntraj(df, path, Boot(N_BOOT, 0.95, 0))
     _assert_png(path)
 
 
 def test_plot_train_vs_test_skips_absent_methods(df: pd.DataFrame, tmp_path: Path) -> None:
     path = tmp_path / "figure6.png"
-    figures.plot_train_vs_test(df, path, "cartpole", ["bc", "icil", "bc_irm"], N_BOOT, 0.95, seed=0)
+    figures.plot_train_vs_test(df, path, "cartpole", ["bc", "icil", "bc_irm"], Boot(N_BOOT, 0.95, 0))
     _assert_png(path)
 
 
 def test_plot_train_vs_test_without_data_raises(df: pd.DataFrame, tmp_path: Path) -> None:
     with pytest.raises(ValueError):
-        figures.plot_train_vs_test(df, tmp_path / "x.png", "cartpole", ["icil"], N_BOOT, 0.95, seed=0)
+        figures.plot_train_vs_test(df, tmp_path / "x.png", "cartpole", ["icil"], Boot(N_BOOT, 0.95, 0))
     assert not (tmp_path / "x.png").exists()
 
 
@@ -158,7 +158,7 @@ def test_table3_markdown() -> None:
 
 
 def test_summary_markdown(df: pd.DataFrame) -> None:
-    md = figures.summary_markdown(df, N_BOOT, 0.95, seed=0)
+    md = figures.summary_markdown(df, Boot(N_BOOT, 0.95, 0))
     assert md.index("### CartPole") < md.index("### Acrobot")
     header = "| Method | " + " | ".join(f"n_traj={k}" for k in N_TRAJS) + " | Action match (n_traj=20) |"
     assert md.count(header) == 2
@@ -171,23 +171,23 @@ def test_summary_markdown(df: pd.DataFrame) -> None:
 
 
 def test_summary_metrics_are_two_headline_numbers_per_slice(df: pd.DataFrame) -> None:
-    metrics = figures.summary_metrics(df, N_BOOT, 0.95, seed=0)
+    metrics = figures.summary_metrics(df, Boot(N_BOOT, 0.95, 0))
     json.dumps(metrics, allow_nan=False)
     assert {k for e in metrics.values() for v in e.values() for k in v} == {"test_return", "test_return_ntraj20"}
     test = df[(df["split"] == "test") & ~df["failed"]]
     bc = test[(test.env == "cartpole") & (test.method == "bc")]
     assert metrics["cartpole"]["bc"] == {"test_return": round(bc.scaled_return.mean(), 4),
                                          "test_return_ntraj20": round(bc[bc.n_traj == 20].scaled_return.mean(), 4)}
-    table = figures.summary_table(df, N_BOOT, 0.95, seed=0)
+    table = figures.summary_table(df, Boot(N_BOOT, 0.95, 0))
     s = summarise(df[df["split"] == "test"], ["env", "method", "n_traj"], "scaled_return", N_BOOT, 0.95, 0)
     pd.testing.assert_frame_equal(table, s)
 
 
 def test_summary_metrics_all_failed_slice_is_none(df: pd.DataFrame) -> None:
     broken = df.assign(failed=df["failed"] | ((df["env"] == "cartpole") & (df["n_traj"] == 20)))
-    leaf = figures.summary_metrics(broken, N_BOOT, 0.95, seed=0)["cartpole"]["bc"]
+    leaf = figures.summary_metrics(broken, Boot(N_BOOT, 0.95, 0))["cartpole"]["bc"]
     assert leaf["test_return_ntraj20"] is None and leaf["test_return"] is not None
-    assert "n/a" in figures.summary_markdown(broken, N_BOOT, 0.95, seed=0)
+    assert "n/a" in figures.summary_markdown(broken, Boot(N_BOOT, 0.95, 0))
 
 
 def test_paired_differences_pair_members_and_drop_failed_pairs(df: pd.DataFrame) -> None:
@@ -202,7 +202,7 @@ def test_paired_differences_pair_members_and_drop_failed_pairs(df: pd.DataFrame)
     assert diffs.loc["acrobot", "diff"] == pytest.approx(expected)
     for env in ("acrobot", "cartpole"):
         assert 0.0 < diffs.loc[env, "lo"] < diffs.loc[env, "diff"] < diffs.loc[env, "hi"]
-    table = figures.comparison_markdown(df, "bc_irm", n_boot=N_BOOT)
+    table = figures.comparison_markdown(df, "bc_irm", Boot(n_boot=N_BOOT))
     assert table.count("| BC-IRM higher |") == 2
 
 

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from helpers import TEST_MEMBERS
 
+import example_method
+
 from icil.config import EBMConfig, IRMConfig, TrainConfig, parse_section
 from icil.data import demos as demo_io
 from icil.ebm import EnergyModel
@@ -118,7 +120,13 @@ SKIPS_NEXT_OBS = [name for name in ALL_METHODS if not tiny(name).uses_next_obs]
 
 
 def test_bc_and_edm_declare_that_they_skip_next_obs() -> None:
-    assert set(SKIPS_NEXT_OBS) == {"bc", "bc_irm", "edm", "edm_irm"}
+    assert set(SKIPS_NEXT_OBS) == {"bc", "bc_irm", "edm", "edm_irm", *example_method.METHODS}
+
+
+def test_the_example_of_docs_extending_is_registered() -> None:
+    """docs/extending.md's example runs as written, and its IRM variant comes for free."""
+    assert set(example_method.METHODS) <= set(ALL_METHODS)
+    assert example_method.EntropyBC.__module__ == "example_method"
 
 
 @pytest.mark.parametrize("name", SKIPS_NEXT_OBS)

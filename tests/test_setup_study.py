@@ -12,11 +12,12 @@ import pytest
 from conftest import REPO
 
 from icil import claims
+from icil.stats import Boot
 from icil.config import ConfigError
 from icil.machine import environment, parse_machine, target_capability
 from icil.params import load_params
 
-BOOT = claims.Boot(n_boot=200, confidence=0.95, seed=0)
+BOOT = Boot(n_boot=200, confidence=0.95, seed=0)
 
 
 def test_a_setup_replaces_only_its_spurious_keys() -> None:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from icil.stats import CONFIDENCE, N_BOOT, SEED, bootstrap_ci, format_ci, paired_differences
+from icil.stats import Boot, format_ci
 
 VALUE = "scaled_return"
 PAIR = ["n_traj", "repetition"]
@@ -41,13 +41,6 @@ class Verdict:
     setup: str
     verdict: str  # holds | fails | inconclusive | not measured
     evidence: str  # the numbers behind it, "mean [lo, hi]"
-
-
-@dataclass(frozen=True)
-class Boot:
-    n_boot: int = N_BOOT
-    confidence: float = CONFIDENCE
-    seed: int = SEED
 
 
 def _decide(lo: float, hi: float) -> str:
@@ -71,7 +64,7 @@ def icil_above_baselines(df: pd.DataFrame, env: str, setup: str, boot: Boot) -> 
     baselines = sorted(m for m in test["method"].unique() if not str(m).startswith("icil"))
     if "icil" not in set(test["method"]) or not baselines:
         return Verdict("icil_above_baselines", env, setup, "not measured", "needs ICIL and a baseline")
-    diffs = paired_differences(test[test["method"].isin([*baselines, "icil"])], "icil", VALUE, **vars(boot))
+    diffs = boot.paired_differences(test[test["method"].isin([*baselines, "icil"])], "icil", VALUE)
     if diffs.empty:
         return Verdict("icil_above_baselines", env, setup, "not measured", "no paired members")
     verdicts = [_decide(r.lo, r.hi) for r in diffs.itertuples()]
@@ -90,9 +83,9 @@ def bc_train_high_test_low(df: pd.DataFrame, env: str, setup: str, near_expert: 
     common = train.index.intersection(test.index)
     if common.empty:
         return Verdict("bc_train_high_test_low", env, setup, "not measured", "needs BC in both environments")
-    train_ci = bootstrap_ci(train.loc[common].to_numpy(), boot.n_boot, boot.confidence, boot.seed)
-    test_ci = bootstrap_ci(test.loc[common].to_numpy(), boot.n_boot, boot.confidence, boot.seed)
-    gap = bootstrap_ci((train.loc[common] - test.loc[common]).to_numpy(), boot.n_boot, boot.confidence, boot.seed)
+    train_ci = boot.ci(train.loc[common].to_numpy())
+    test_ci = boot.ci(test.loc[common].to_numpy())
+    gap = boot.ci((train.loc[common] - test.loc[common]).to_numpy())
     near = train_ci[0] >= near_expert
     lower = _decide(gap[1], gap[2])
     verdict = "fails" if not near else lower
@@ -107,8 +100,7 @@ def inv_removal_hurts_most(df: pd.DataFrame, env: str, setup: str, boot: Boot) -
     variants = sorted(m for m in test["method"].unique() if str(m).startswith("icil_no_"))
     if "icil" not in set(test["method"]) or "icil_no_inv" not in variants:
         return Verdict("inv_removal_hurts_most", env, setup, "not measured", "needs ICIL and icil_no_inv")
-    drops = paired_differences(test[test["method"].isin(["icil", *variants])], "icil", VALUE,
-                               **vars(boot)).set_index("method")
+    drops = boot.paired_differences(test[test["method"].isin(["icil", *variants])], "icil", VALUE).set_index("method")
     inv = drops.loc["icil_no_inv"]
     others = drops.drop(index="icil_no_inv")
     largest_other = others["diff"].max() if len(others) else -np.inf
@@ -145,8 +137,7 @@ def icil_degrades_least(df: pd.DataFrame, env: str, setup: str, boot: Boot) -> V
         common = other.index.intersection(icil.index)
         if common.empty:
             continue
-        diff = bootstrap_ci((other.loc[common] - icil.loc[common]).to_numpy(), boot.n_boot, boot.confidence,
-                            boot.seed)
+        diff = boot.ci((other.loc[common] - icil.loc[common]).to_numpy())
         verdicts.append(_decide(diff[1], diff[2]))
         parts.append(f"{method} falls {other.mean():.3f} (minus ICIL's fall {format_ci(*diff)})")
     if not verdicts:

@@ -28,6 +28,7 @@ from icil.nn.factory import MemberNetwork
 from icil.parallel import group_count, map_jobs, member_groups
 from icil.nn.optim import MemberAdam
 from icil.seeding import derive_seed
+from icil.versioned_file import load_versioned, save_versioned
 
 
 class EnergyModel(torch.nn.Module):
@@ -239,24 +240,16 @@ def chunked_energy(energy, x: torch.Tensor) -> torch.Tensor:
 def save_energy(path: Path, env: str, members: list, cfg: EBMConfig, obs_shape: tuple[int, ...] | int,
                 state_dict: dict[str, torch.Tensor], encoder: EncoderConfig | None = None) -> None:
     """Write the members' energy models (``state_dict`` of an :class:`EnergyModel`)."""
-    from icil.nn.device import stage_provenance
-
     shape = [obs_shape] if isinstance(obs_shape, int) else list(obs_shape)
-    torch.save({"format_version": ENERGY_VERSION, "provenance": stage_provenance(), "env": env, "obs_shape": shape, "config": dataclasses.asdict(cfg),
-                "encoder": None if encoder is None else dataclasses.asdict(encoder),
-                "members": [m.__dict__ for m in members], "state_dict": state_dict}, path)
+    save_versioned(path, ENERGY_VERSION, {
+        "env": env, "obs_shape": shape, "config": dataclasses.asdict(cfg),
+        "encoder": None if encoder is None else dataclasses.asdict(encoder),
+        "members": [m.__dict__ for m in members], "state_dict": state_dict})
 
 
 def load_energy(path: Path, seeds: list[int]) -> EnergyModel:
     """The frozen energy models of the members with ``seeds`` (in that order) from an ebm checkpoint."""
-    if not path.exists():
-        raise FileNotFoundError(f"energy model not found: {path} (run `dvc repro ebm`)")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types for corrupt archives
-        raise ValueError(f"cannot read energy model {path}: {err}") from None
-    if not isinstance(raw, dict) or raw.get("format_version") != ENERGY_VERSION:
-        raise ValueError(f"{path} is not a version-{ENERGY_VERSION} energy model")
+    raw = load_versioned(path, ENERGY_VERSION, "energy model", "`dvc repro ebm`")
     saved = [m["seed"] for m in raw["members"]]
     missing = sorted(set(seeds) - set(saved))
     if missing:

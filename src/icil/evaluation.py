@@ -21,6 +21,7 @@ from icil.envs import spurious
 from icil.envs.registry import make_batch_env
 from icil.envs.rollout import rollout
 from icil.methods.base import Method
+from icil.parallel import MethodJob
 
 
 @dataclass(frozen=True)
@@ -122,16 +123,11 @@ def evaluate_atari_members(method: Method, gym_id: str, config: AtariConfig, ang
 
 
 @dataclass(frozen=True)
-class EvalJob:
-    """One group of members to evaluate in one split (picklable, for worker processes)."""
+class EvalJob(MethodJob):
+    """One group of members to evaluate in one split."""
 
     FILE_FIELDS: ClassVar[tuple[str, ...]] = ("expert_model", "expert_vecnormalize")
-    """Fields naming files the job reads (sent with it to a Ray worker, :mod:`icil.cluster`)."""
 
-    method: str
-    method_config: object
-    task: object
-    train: object
     members: list
     state_dict: dict
     env_id: str

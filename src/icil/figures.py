@@ -1,7 +1,7 @@
 """The paper's figures (3 and 6) and markdown tables, built from evaluation outputs only.
 
-Every interval drawn or printed comes from :func:`icil.stats.summarise`, so figures, tables
-and metrics show the same numbers for the same ``n_boot``/``confidence``/``seed``.
+Every interval drawn or printed comes from one :class:`icil.stats.Boot` (params.yaml `report`), so
+figures, tables and metrics show the same numbers for the same settings.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from icil.atomic import atomic_file  # noqa: E402
-from icil.stats import CONFIDENCE, N_BOOT, SEED, format_ci, paired_differences, summarise  # noqa: E402
+from icil.stats import Boot, format_ci  # noqa: E402
 
 METHOD_LABELS = {
     "bc": "BC",
@@ -180,22 +180,21 @@ def _finish_panel(fig: Figure, ax: Axes, title: str, xticks: Iterable, xlabel: s
     fig.legend(*legend_entries([ax]), loc="outside right center", frameon=False)
 
 
-def plot_scaled_return_vs_ntraj(
-    df: pd.DataFrame,
-    path: str | os.PathLike,
-    n_boot: int = N_BOOT,
-    confidence: float = CONFIDENCE,
-    seed: int = SEED,
-) -> None:
+def test_split_rows(df: pd.DataFrame, purpose: str) -> pd.DataFrame:
+    """The test-split rows of ``df``; none raises ValueError saying what they were ``purpose`` (for)."""
+    rows = df[df["split"] == "test"]
+    if rows.empty:
+        raise ValueError(f"no test-split rows {purpose}")
+    return rows
+
+
+def plot_scaled_return_vs_ntraj(df: pd.DataFrame, path: str | os.PathLike, boot: Boot = Boot()) -> None:
     """Figure 3: scaled test return against ``n_traj``, one panel per env, one line per method."""
-    test = df[df["split"] == "test"]
-    if test.empty:
-        raise ValueError("no test-split rows to plot")
-    summary = summarise(test, ["env", "method", "n_traj"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(test_split_rows(df, "to plot"), ["env", "method", "n_traj"], VALUE)
     envs = ordered(summary["env"], ENV_LABELS)
     methods = ordered(summary["method"], METHOD_LABELS)
     with _png_figure(path, len(envs), (4.0 * len(envs) + 1.6, 3.8)) as (fig, axes):
-        band_caption(fig, summary, confidence)
+        band_caption(fig, summary, boot.confidence)
         for ax, env in zip(axes, envs):
             env_summary = summary[summary["env"] == env]
             for method in methods:
@@ -210,15 +209,8 @@ def plot_scaled_return_vs_ntraj(
         fig.legend(*legend_entries(axes), loc="outside right center", frameon=False)
 
 
-def plot_train_vs_test(
-    df: pd.DataFrame,
-    path: str | os.PathLike,
-    env: str,
-    methods: Sequence[str],
-    n_boot: int = N_BOOT,
-    confidence: float = CONFIDENCE,
-    seed: int = SEED,
-) -> None:
+def plot_train_vs_test(df: pd.DataFrame, path: str | os.PathLike, env: str, methods: Sequence[str],
+                       boot: Boot = Boot()) -> None:
     """Figure 6: scaled return against ``n_traj`` for one env; solid = test, dashed = train.
 
     Methods absent from ``df`` are skipped.
@@ -226,9 +218,9 @@ def plot_train_vs_test(
     rows = df[(df["env"] == env) & df["method"].isin(methods)]
     if rows.empty:
         raise ValueError(f"no rows for env {env!r} and methods {list(methods)}")
-    summary = summarise(rows, ["method", "split", "n_traj"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(rows, ["method", "split", "n_traj"], VALUE)
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
-        band_caption(fig, summary, confidence)
+        band_caption(fig, summary, boot.confidence)
         for method in dict.fromkeys(methods):
             for split, linestyle in SPLIT_LINESTYLES.items():
                 part = summary[(summary["method"] == method) & (summary["split"] == split)]
@@ -245,22 +237,15 @@ def plot_train_vs_test(
         fig.legend(handles, labels, loc="outside right center", frameon=False)
 
 
-def plot_ablation(
-    df: pd.DataFrame,
-    path: str | os.PathLike,
-    env: str,
-    methods: Sequence[str],
-    n_boot: int = N_BOOT,
-    confidence: float = CONFIDENCE,
-    seed: int = SEED,
-) -> None:
+def plot_ablation(df: pd.DataFrame, path: str | os.PathLike, env: str, methods: Sequence[str],
+                  boot: Boot = Boot()) -> None:
     """Figure 5: scaled test return against ``n_traj`` for ICIL, each ablated variant and BC on one env."""
     rows = df[(df["env"] == env) & df["method"].isin(methods) & (df["split"] == "test")]
     if rows.empty:
         raise ValueError(f"no test rows for env {env!r} and methods {list(methods)}")
-    summary = summarise(rows, ["method", "n_traj"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(rows, ["method", "n_traj"], VALUE)
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
-        band_caption(fig, summary, confidence)
+        band_caption(fig, summary, boot.confidence)
         for method in dict.fromkeys(methods):
             part = summary[summary["method"] == method]
             if not part.empty:
@@ -269,31 +254,23 @@ def plot_ablation(
                       YLABEL_TEST)
 
 
-def plot_noise_size(
-    df: pd.DataFrame,
-    path: str | os.PathLike,
-    n_boot: int = N_BOOT,
-    confidence: float = CONFIDENCE,
-    seed: int = SEED,
-) -> None:
+def plot_noise_size(df: pd.DataFrame, path: str | os.PathLike, boot: Boot = Boot()) -> None:
     """Figure 7: scaled test return against the number of noise variables, one line per method."""
-    rows = df[df["split"] == "test"]
-    if rows.empty:
-        raise ValueError("no test rows for the noise-size study")
-    summary = summarise(rows, ["method", "n_noise"], VALUE, n_boot, confidence, seed)
+    rows = test_split_rows(df, "for the noise-size study")
+    summary = boot.summarise(rows, ["method", "n_noise"], VALUE)
     envs = sorted(rows["env"].unique())
     n_traj = sorted(rows["n_traj"].unique())
     with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
-        band_caption(fig, summary, confidence)
+        band_caption(fig, summary, boot.confidence)
         for method in ordered(summary["method"], METHOD_LABELS):
             draw_band(ax, summary[summary["method"] == method], method, x="n_noise")
         _finish_panel(fig, ax, f"{', '.join(env_label(e) for e in envs)}: N_traj = {', '.join(map(str, n_traj))}",
                       summary["n_noise"].unique(), "Number of noise variables", YLABEL_TEST)
 
 
-def noise_markdown(df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED) -> str:
+def noise_markdown(df: pd.DataFrame, boot: Boot = Boot()) -> str:
     """Figure 7's numbers: rows = methods, columns = numbers of noise variables, "mean [lo, hi]"."""
-    summary = summarise(df[df["split"] == "test"], ["method", "n_noise"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(df[df["split"] == "test"], ["method", "n_noise"], VALUE)
     sizes = sorted(summary["n_noise"].unique())
     body = []
     for method in ordered(summary["method"], METHOD_LABELS):
@@ -381,9 +358,9 @@ def table3_markdown(rows: list[dict]) -> str:
     return "\n".join(markdown_table(TABLE3_HEADER, body)) + "\n"
 
 
-def _test_summary(df: pd.DataFrame, value: str, n_boot: int, confidence: float, seed: int) -> pd.DataFrame:
+def _test_summary(df: pd.DataFrame, value: str, boot: Boot) -> pd.DataFrame:
     """Bootstrap summary of ``value`` on the test split by env, method and n_traj."""
-    return summarise(df[df["split"] == "test"], ["env", "method", "n_traj"], value, n_boot, confidence, seed)
+    return boot.summarise(df[df["split"] == "test"], ["env", "method", "n_traj"], value)
 
 
 def _cell(summary: pd.DataFrame, env: str, method: str, n_traj: int) -> str:
@@ -393,18 +370,18 @@ def _cell(summary: pd.DataFrame, env: str, method: str, n_traj: int) -> str:
 
 
 def summary_markdown(
-    df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+    df: pd.DataFrame, boot: Boot = Boot()
 ) -> str:
     """One markdown table per env: scaled test return ``mean [lo, hi]`` by method and n_traj.
 
     A last column gives the test action match at the env's largest n_traj; failed members
     (excluded from every cell) are listed under the table.
     """
-    ret = _test_summary(df, VALUE, n_boot, confidence, seed)
-    match = _test_summary(df, "action_match", n_boot, confidence, seed)
+    ret = _test_summary(df, VALUE, boot)
+    match = _test_summary(df, "action_match", boot)
     lines = [
         "Scaled test return (0 = random, 1 = demonstrator): mean [lo, hi] over repetitions, "
-        f"{confidence:.0%} percentile bootstrap ({n_boot} resamples, seed {seed}); failed members excluded.",
+        f"{boot.confidence:.0%} percentile bootstrap ({boot.n_boot} resamples, seed {boot.seed}); failed members excluded.",
         "",
     ]
     for env in ordered(ret["env"], ENV_LABELS):
@@ -428,17 +405,17 @@ def summary_markdown(
 
 
 def comparison_markdown(
-    df: pd.DataFrame, reference: str = "icil", n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+    df: pd.DataFrame, reference: str = "icil", boot: Boot = Boot()
 ) -> str:
     """Every method against ``reference`` on the test split, one table per env: both means over all
     N_traj and the paired difference (reference - method) with its interval and a verdict."""
     test = df[df["split"] == "test"]
-    diffs = paired_differences(test, reference, VALUE, n_boot, confidence, seed)
+    diffs = boot.paired_differences(test, reference, VALUE)
     if diffs.empty:
         return f"No method shares members with {method_label(reference)}."
     ref = method_label(reference)
     lines = [f"{ref} minus each method, scaled test return paired by (N_traj, repetition) and pooled over "
-             f"N_traj; {confidence:.0%} percentile bootstrap of the mean difference. \"{ref} higher\" means the "
+             f"N_traj; {boot.confidence:.0%} percentile bootstrap of the mean difference. \"{ref} higher\" means the "
              "interval lies above 0.", ""]
     for env in ordered(diffs["env"], ENV_LABELS):
         body = []
@@ -453,7 +430,7 @@ def comparison_markdown(
 
 
 def summary_metrics(
-    df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+    df: pd.DataFrame, boot: Boot = Boot()
 ) -> dict:
     """DVC's headline metrics ``{env: {method: {"test_return": ..., "test_return_ntraj<k>": ...}}}``:
     the mean scaled test return over every member of the slice and at its largest N_traj (4 decimals,
@@ -470,10 +447,10 @@ def summary_metrics(
 
 
 def summary_table(
-    df: pd.DataFrame, n_boot: int = N_BOOT, confidence: float = CONFIDENCE, seed: int = SEED
+    df: pd.DataFrame, boot: Boot = Boot()
 ) -> pd.DataFrame:
     """Every (env, method, n_traj) cell of the test split: mean scaled return, its interval, members."""
-    return _test_summary(df, VALUE, n_boot, confidence, seed)
+    return _test_summary(df, VALUE, boot)
 
 
 def _rounded(value: float) -> float | None:

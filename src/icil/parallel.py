@@ -19,8 +19,9 @@ import contextlib
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from multiprocessing import get_context
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -28,6 +29,23 @@ from icil.nn.allocator import huge_pages_for_workers
 
 if TYPE_CHECKING:
     from icil.config import RuntimeConfig
+
+
+@dataclass(frozen=True)
+class MethodJob:
+    """What every job of one method's members carries to a worker (picklable; the subclasses add
+    their own fields: :class:`icil.training.TrainJob`, :class:`icil.evaluation.EvalJob`)."""
+
+    FILE_FIELDS: ClassVar[tuple[str, ...]] = ()
+    """Fields naming files the job reads (sent with it to a Ray worker, :mod:`icil.cluster`)."""
+
+    method: str
+    """The registered method (``methods.registry``), e.g. "bc_irm"."""
+    method_config: Any
+    task: Any
+    """The :class:`icil.methods.base.TaskSpec`."""
+    train: Any
+    """The :class:`icil.config.TrainConfig`."""
 
 R = TypeVar("R")
 

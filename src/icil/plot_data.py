@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import pandas as pd
 
 from icil.figures import env_label, method_label
-from icil.stats import summarise
+from icil.stats import Boot
 
 VALUE = "scaled_return"
 SPLIT_PANELS = {"test": "test environment", "train": "training environment 0"}
@@ -26,31 +26,29 @@ def _labelled(summary: pd.DataFrame, panel: pd.Series | str) -> pd.DataFrame:
     return out[cols].round({"mean": 4, "lo": 4, "hi": 4})
 
 
-def figure3(df: pd.DataFrame, n_boot: int, confidence: float, seed: int) -> pd.DataFrame:
+def figure3(df: pd.DataFrame, boot: Boot) -> pd.DataFrame:
     """Scaled test return against N_traj, a panel per task and a line per method."""
     test = df[df["split"] == "test"]
-    summary = summarise(test, ["env", "method", "n_traj"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(test, ["env", "method", "n_traj"], VALUE)
     return _labelled(summary, summary["env"].map(env_label))
 
 
-def figure5(df: pd.DataFrame, env: str, methods: Sequence[str], n_boot: int, confidence: float,
-            seed: int) -> pd.DataFrame:
+def figure5(df: pd.DataFrame, env: str, methods: Sequence[str], boot: Boot) -> pd.DataFrame:
     """Scaled test return against N_traj for ICIL, its ablated variants and BC on one task."""
     rows = df[(df["env"] == env) & df["method"].isin(methods) & (df["split"] == "test")]
-    summary = summarise(rows, ["method", "n_traj"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(rows, ["method", "n_traj"], VALUE)
     return _labelled(summary, env_label(env))
 
 
-def figure6(df: pd.DataFrame, env: str, methods: Sequence[str], n_boot: int, confidence: float,
-            seed: int) -> pd.DataFrame:
+def figure6(df: pd.DataFrame, env: str, methods: Sequence[str], boot: Boot) -> pd.DataFrame:
     """Scaled return against N_traj for one task, a panel per environment (test, training)."""
     rows = df[(df["env"] == env) & df["method"].isin(methods)]
-    summary = summarise(rows, ["method", "split", "n_traj"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(rows, ["method", "split", "n_traj"], VALUE)
     return _labelled(summary, summary["split"].map(SPLIT_PANELS))
 
 
-def figure7(df: pd.DataFrame, n_boot: int, confidence: float, seed: int) -> pd.DataFrame:
+def figure7(df: pd.DataFrame, boot: Boot) -> pd.DataFrame:
     """Scaled test return against the number of noise variables, a line per method."""
     rows = df[df["split"] == "test"]
-    summary = summarise(rows, ["env", "method", "n_noise"], VALUE, n_boot, confidence, seed)
+    summary = boot.summarise(rows, ["env", "method", "n_noise"], VALUE)
     return _labelled(summary, summary["env"].map(env_label))

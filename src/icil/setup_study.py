@@ -14,7 +14,7 @@ import pandas as pd
 
 from icil import claims, figures
 from icil.config import SetupStudyConfig
-from icil.stats import format_ci, summarise
+from icil.stats import Boot, format_ci
 
 VALUE = "scaled_return"
 CELL = ["env", "setup", "method", "split", "n_traj"]
@@ -51,12 +51,11 @@ def train_test_gaps(df: pd.DataFrame) -> pd.DataFrame:
     return gap.assign(split="gap", failed=False)
 
 
-def plot_study(df: pd.DataFrame, path: str | os.PathLike, setups: list[str], boot: claims.Boot) -> None:
+def plot_study(df: pd.DataFrame, path: str | os.PathLike, setups: list[str], boot: Boot) -> None:
     """Per task two rows of panels, one panel per set-up: scaled test return against N_traj, and the
     train-minus-test gap, one line per method."""
     data = pd.concat([df, train_test_gaps(df)], ignore_index=True)
-    summary = summarise(data[data["split"].isin(["test", "gap"])], ["env", "setup", "method", "split", "n_traj"],
-                        VALUE, boot.n_boot, boot.confidence, boot.seed)
+    summary = boot.summarise(data[data["split"].isin(["test", "gap"])], ["env", "setup", "method", "split", "n_traj"], VALUE)
     envs = figures.ordered(summary["env"], figures.ENV_LABELS)
     rows = [(env, split) for env in envs for split in ("test", "gap")]
     with figures.png_grid(path, len(rows), len(setups), (3.1 * len(setups) + 1.6, 2.6 * len(rows))) as (fig, axes):
@@ -81,10 +80,10 @@ def plot_study(df: pd.DataFrame, path: str | os.PathLike, setups: list[str], boo
                    frameon=False)
 
 
-def study_markdown(df: pd.DataFrame, setups: list[str], boot: claims.Boot) -> str:
+def study_markdown(df: pd.DataFrame, setups: list[str], boot: Boot) -> str:
     """Per task: set-up x method, test and train scaled return and their gap, pooled over N_traj."""
     data = pd.concat([df, train_test_gaps(df)], ignore_index=True)
-    summary = summarise(data, ["env", "setup", "method", "split"], VALUE, boot.n_boot, boot.confidence, boot.seed)
+    summary = boot.summarise(data, ["env", "setup", "method", "split"], VALUE)
     lines = [f"Scaled return pooled over N_traj, mean [lo, hi], {boot.confidence:.0%} percentile bootstrap "
              f"({boot.n_boot} resamples); `train - test` pairs each member's two environments.", ""]
     for env in figures.ordered(summary["env"], figures.ENV_LABELS):
@@ -101,7 +100,7 @@ def study_markdown(df: pd.DataFrame, setups: list[str], boot: claims.Boot) -> st
     return "\n".join(lines)
 
 
-def study_verdicts(df: pd.DataFrame, setups: list[str], near_expert: float, boot: claims.Boot) -> list[claims.Verdict]:
+def study_verdicts(df: pd.DataFrame, setups: list[str], near_expert: float, boot: Boot) -> list[claims.Verdict]:
     """Claims 1-3 under every set-up of the study, where its methods were trained (claim 3 needs the
     ablation variants in ``compared_methods``)."""
     out = []
@@ -117,17 +116,17 @@ def study_verdicts(df: pd.DataFrame, setups: list[str], near_expert: float, boot
     return out
 
 
-def compare_machines(a: pd.DataFrame, b: pd.DataFrame, boot: claims.Boot) -> pd.DataFrame:
+def compare_machines(a: pd.DataFrame, b: pd.DataFrame, boot: Boot) -> pd.DataFrame:
     """Cell by cell (env, set-up, method, split, N_traj): each machine's mean and interval and whether
     the two intervals overlap."""
-    sa, sb = (summarise(d, CELL, VALUE, boot.n_boot, boot.confidence, boot.seed) for d in (a, b))
+    sa, sb = (boot.summarise(d, CELL, VALUE) for d in (a, b))
     both = sa.merge(sb, on=CELL, suffixes=("_a", "_b"))
     return both.assign(overlap=(both["lo_a"] <= both["hi_b"]) & (both["lo_b"] <= both["hi_a"]),
                        difference=both["mean_b"] - both["mean_a"])
 
 
 def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[claims.Verdict]],
-                           machines: tuple[str, str], boot: claims.Boot) -> str:
+                           machines: tuple[str, str], boot: Boot) -> str:
     """The cross-machine reproduction: interval overlap per cell and each claim's verdict on both."""
     a, b = machines
     n, overlap = len(cells_table), int(cells_table["overlap"].sum())

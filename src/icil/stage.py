@@ -20,7 +20,9 @@ from icil.nn.device import provenance, resolve_device
 
 if TYPE_CHECKING:
     from icil.data.demos import Demonstrations
+    from icil.data.members import Member
     from icil.experts import ExpertPolicy
+    from icil.training import TrainJob, TrainResult
 
 
 def expert_files(folder: Path) -> tuple[Path, Path | None]:
@@ -123,6 +125,30 @@ def provenance_columns(params: Params) -> dict[str, str]:
 def stage_name(default: str) -> str:
     """DVC's name of the running stage (``DVC_STAGE``), else ``default`` (a stage script run by hand)."""
     return os.environ.get("DVC_STAGE") or default
+
+
+def grid_members(params: Params, env: str) -> tuple[list["Member"], int]:
+    """The members of task ``env``'s grid (every N_traj x repetition, each with its own seed) and the
+    pool stride: how many trajectories per environment each repetition owns."""
+    from icil.data.members import Member
+    from icil.seeding import member_seed
+
+    grid = params.grid
+    members = [Member(n, r, member_seed(grid.seed, env, n, r)) for n in grid.n_traj for r in range(grid.repetitions)]
+    return members, params.demos.trajectories_per_env // grid.repetitions
+
+
+def train_slice(stage: str, job: "TrainJob", params: Params) -> "TrainResult":
+    """Train ``job``'s members for stage ``stage`` (:func:`icil.training.train_parallel`); a non-finite or
+    diverging loss, a cluster failure or a slice whose members all failed exits naming the stage."""
+    from icil.training import NonFiniteLossError, train_parallel
+
+    try:
+        result = train_parallel(job, params.runtime)
+    except (NonFiniteLossError, ClusterError) as err:
+        raise SystemExit(f"error: stage {stage}: {err}") from None
+    check_members_trained(stage, job.members, result.failed, result.failed_at)
+    return result
 
 
 def check_members_trained(stage: str, members: list[Any], failed: Any, failed_at: Any) -> None:

@@ -4,6 +4,7 @@ evaluation outputs."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -102,3 +103,25 @@ def paired_differences(
                      len(common)))
     return pd.DataFrame(rows, columns=["env", "method", "method_mean", "reference_mean", "diff", "lo", "hi",
                                        "n_pairs"])
+
+
+@dataclass(frozen=True)
+class Boot:
+    """How every interval of a figure, table or verdict is drawn (params.yaml `report`): the sample
+    mean with its ``confidence`` percentile-bootstrap interval over ``n_boot`` resamples, seeded by ``seed``."""
+
+    n_boot: int = N_BOOT
+    confidence: float = CONFIDENCE
+    seed: int = SEED
+
+    def ci(self, values: np.ndarray) -> tuple[float, float, float]:
+        """(mean, lo, hi) of ``values`` (:func:`bootstrap_ci`)."""
+        return bootstrap_ci(values, self.n_boot, self.confidence, self.seed)
+
+    def summarise(self, df: pd.DataFrame, by: list[str], value: str) -> pd.DataFrame:
+        """:func:`summarise` with these settings."""
+        return summarise(df, by, value, self.n_boot, self.confidence, self.seed)
+
+    def paired_differences(self, df: pd.DataFrame, reference: str, value: str) -> pd.DataFrame:
+        """:func:`paired_differences` with these settings."""
+        return paired_differences(df, reference, value, self.n_boot, self.confidence, self.seed)

@@ -25,7 +25,8 @@ from icil.ebm import load_energy
 from icil.methods.base import Method, TaskSpec
 from icil.methods.registry import build_method
 from icil.nn.allocator import keep_freed_memory
-from icil.parallel import group_count, map_jobs, member_groups
+from icil.parallel import MethodJob, group_count, map_jobs, member_groups
+from icil.versioned_file import load_versioned, save_versioned
 
 class NonFiniteLossError(RuntimeError):
     """A member's loss (or another of its training terms) became NaN or infinite, or diverged."""
@@ -52,16 +53,11 @@ class TrainResult:
 
 
 @dataclass(frozen=True)
-class TrainJob:
+class TrainJob(MethodJob):
     """Everything a (possibly remote) worker needs to train a group of members."""
 
     FILE_FIELDS: ClassVar[tuple[str, ...]] = ("demos_path", "energy_path")
-    """Fields naming files the job reads (sent with it to a Ray worker, :mod:`icil.cluster`)."""
 
-    method: str
-    method_config: Any
-    task: TaskSpec
-    train: TrainConfig
     demos_path: Path
     members: list[Member]
     pool_stride: int
@@ -210,24 +206,14 @@ class Checkpoint:
 
 def save_checkpoint(path: Path, method: str, env: str, task: TaskSpec, result: TrainResult) -> None:
     """Write the checkpoint to ``path`` (callers write into a temp folder renamed as a whole)."""
-    from icil.nn.device import stage_provenance
-
-    torch.save({"format_version": CHECKPOINT_VERSION, "method": method, "env": env, "task": task.to_dict(),
-                "provenance": stage_provenance(),
-                "members": [m.__dict__ for m in result.members], "failed": result.failed.tolist(),
-                "state_dict": result.state_dict}, path)
+    save_versioned(path, CHECKPOINT_VERSION, {
+        "method": method, "env": env, "task": task.to_dict(), "members": [m.__dict__ for m in result.members],
+        "failed": result.failed.tolist(), "state_dict": result.state_dict})
 
 
 def load_checkpoint(path: Path) -> Checkpoint:
     """Read a checkpoint; a missing, corrupt or foreign file raises ValueError naming it."""
-    if not path.exists():
-        raise FileNotFoundError(f"trained model not found: {path} (run the train stage)")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types for corrupt archives
-        raise ValueError(f"cannot read trained model {path}: {err}") from None
-    if not isinstance(raw, dict) or raw.get("format_version") != CHECKPOINT_VERSION:
-        raise ValueError(f"trained model {path} is not a version-{CHECKPOINT_VERSION} icil checkpoint")
+    raw = load_versioned(path, CHECKPOINT_VERSION, "trained model", "the train stage")
     return Checkpoint(raw["method"], raw["env"], TaskSpec.from_dict(raw["task"]), [Member(**m) for m in raw["members"]],
                       np.asarray(raw["failed"], bool), raw["state_dict"])
 

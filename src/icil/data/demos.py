@@ -52,12 +52,11 @@ class DemoFormatError(ValueError):
 
 
 @dataclass(frozen=True)
-class Demonstrations:
-    """Expert transitions of every training environment of one task (shapes in the module doc)."""
+class EpisodeTable:
+    """What every demonstration set holds besides its observations (shapes in the module doc): per
+    transition its action, environment and episode; per episode its environment, rank in that
+    environment's pool, return and length."""
 
-    observations: np.ndarray
-    next_observations: np.ndarray
-    states: np.ndarray
     actions: np.ndarray
     env_ids: np.ndarray
     episode_ids: np.ndarray
@@ -65,19 +64,10 @@ class Demonstrations:
     episode_rank: np.ndarray
     episode_returns: np.ndarray
     episode_lengths: np.ndarray
-    meta: dict[str, Any]
 
     @property
     def n_envs(self) -> int:
         return int(self.episode_env.max()) + 1
-
-    @property
-    def obs_dim(self) -> int:
-        return self.observations.shape[1]
-
-    @property
-    def obs_shape(self) -> tuple[int, ...]:
-        return tuple(self.observations.shape[1:])
 
     def episodes_per_env(self) -> np.ndarray:
         """Episodes in each training environment's pool, int64 [E]."""
@@ -86,6 +76,25 @@ class Demonstrations:
     def select(self, env: int, ranks: range) -> np.ndarray:
         """Transition indices (int64 [n]) of environment ``env``'s episodes whose rank is in ``ranks``."""
         return select_transitions(self.episode_env, self.episode_rank, self.episode_ids, env, ranks)
+
+
+@dataclass(frozen=True)
+class Demonstrations(EpisodeTable):
+    """Expert transitions of every training environment of one task, with their observations as
+    vectors (shapes in the module doc)."""
+
+    observations: np.ndarray
+    next_observations: np.ndarray
+    states: np.ndarray
+    meta: dict[str, Any]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return tuple(self.observations.shape[1:])
 
 
 def select_transitions(episode_env: np.ndarray, episode_rank: np.ndarray, episode_ids: np.ndarray, env: int,

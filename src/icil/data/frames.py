@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from icil.config import AtariConfig, ConfigError
-from icil.data.demos import DemoFormatError, check_arrays, read_archive, select_transitions, write_archive
+from icil.data.demos import DemoFormatError, EpisodeTable, check_arrays, read_archive, write_archive
 
 FRAME_FORMAT_VERSION = 2
 ARRAYS: dict[str, tuple[int, str]] = {
@@ -51,19 +51,13 @@ PER_EPISODE = ("episode_env", "episode_rank", "episode_returns", "episode_length
 
 
 @dataclass(frozen=True)
-class FrameDemonstrations:
-    """Expert transitions of every training environment of a frame task (shapes in the module doc)."""
+class FrameDemonstrations(EpisodeTable):
+    """Expert transitions of every training environment of a frame task, frames stored once per step
+    (shapes in the module doc)."""
 
     frames: np.ndarray
     frame_index: np.ndarray
     next_frame_index: np.ndarray
-    actions: np.ndarray
-    env_ids: np.ndarray
-    episode_ids: np.ndarray
-    episode_env: np.ndarray
-    episode_rank: np.ndarray
-    episode_returns: np.ndarray
-    episode_lengths: np.ndarray
     episode_first_frame: np.ndarray
     meta: dict[str, Any]
 
@@ -75,10 +69,6 @@ class FrameDemonstrations:
     def obs_shape(self) -> tuple[int, int, int]:
         """(k, H, W), one stacked observation."""
         return (self.frame_stack, *self.frames.shape[1:])
-
-    @property
-    def n_envs(self) -> int:
-        return int(self.episode_env.max()) + 1
 
     def stack(self, index: np.ndarray) -> np.ndarray:
         """Frames int64 [B] -> stacked observations uint8 [B, k, H, W]: each frame and the k - 1
@@ -95,10 +85,6 @@ class FrameDemonstrations:
     def next_observations(self, rows: np.ndarray) -> np.ndarray:
         """Transitions int64 [B] -> the stacked observations ``next_state_horizon`` steps later."""
         return self.stack(self.next_frame_index[rows])
-
-    def select(self, env: int, ranks: range) -> np.ndarray:
-        """Transition indices (int64 [n]) of environment ``env``'s episodes whose rank is in ``ranks``."""
-        return select_transitions(self.episode_env, self.episode_rank, self.episode_ids, env, ranks)
 
     def _episode_of_frame(self, index: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.episode_first_frame, index, side="right") - 1

@@ -193,10 +193,17 @@ class RiskMethod(Method):
         super().__init__(task, train, config, seeds)
         self.irm = irm
 
+    def risk_draws(self, batch: Batch) -> Any:
+        """What this iteration's risks draw at random (EDM's SGLD samples, ValueDICE's Gumbel noise):
+        drawn once per iteration, before the objective, and handed to :meth:`env_risks`, so that the
+        risk is a plain function of IRMv1's dummy scale. None by default."""
+        return None
+
     @abstractmethod
-    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
+    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None, draws: Any) -> torch.Tensor:
         """Per-member, per-environment risk [M, E]. ``logit_scale`` [M, E, 1, 1] multiplies the
-        predictor's output (IRMv1's dummy classifier w); None means w = 1 without a graph."""
+        predictor's output (IRMv1's dummy classifier w); None means w = 1 without a graph.
+        ``draws``: this iteration's :meth:`risk_draws`."""
 
     def extra_loss(self, batch: Batch) -> dict[str, torch.Tensor]:
         """Terms outside the per-environment risk (per member [M]); none by default."""
@@ -205,17 +212,19 @@ class RiskMethod(Method):
     def build_optimisers(self) -> list[MemberAdam]:
         return [adam(self.parameters(), self.train_cfg.learning_rate)]
 
-    def risk_objective(self, batch: Batch, iteration: int) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-        """``sum_e R_e`` (or IRMv1's objective) per member [M], the risks [M, E] and IRM metrics."""
+    def risk_objective(self, batch: Batch, iteration: int, draws: Any
+                       ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """``sum_e R_e`` (or IRMv1's objective) per member [M], the risks [M, E] and IRM metrics;
+        ``draws``: this iteration's :meth:`risk_draws`."""
         if self.irm is None:
-            risks = self.env_risks(batch, None)
+            risks = self.env_risks(batch, None, draws)
             return risks.sum(1), risks, {}
-        loss, risks, penalty = irmv1_objective(lambda w: self.env_risks(batch, w), self.irm, iteration,
+        loss, risks, penalty = irmv1_objective(lambda w: self.env_risks(batch, w, draws), self.irm, iteration,
                                                self.n_members, self.task.n_envs)
         return loss, risks, {"irm_penalty": penalty.detach().sum(1)}
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
-        loss, risks, metrics = self.risk_objective(batch, iteration)
+        loss, risks, metrics = self.risk_objective(batch, iteration, self.risk_draws(batch))
         extras = self.extra_loss(batch)
         for term in extras.values():
             loss = loss + term

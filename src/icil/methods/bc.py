@@ -33,7 +33,7 @@ class BC(RiskMethod):
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.policy(obs)
 
-    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
+    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None, draws: None) -> torch.Tensor:
         m, e, b = batch.actions.shape
         obs, actions, _ = batch.flat()
         logits = self.policy(obs).reshape(m, e, b, -1)

@@ -48,7 +48,6 @@ class EDM(RiskMethod):
         self.policy = self.network("policy", task.obs_shape, (task.n_actions,))
         buffer = torch.stack([self._uniform((config.sgld_buffer_size, *task.obs_shape), g) for g in self.generators])
         self.register_buffer("sgld_buffer", buffer, persistent=False)
-        self._negatives: torch.Tensor | None = None
 
     @staticmethod
     def _uniform(shape: tuple[int, ...], generator: torch.Generator) -> torch.Tensor:
@@ -83,20 +82,16 @@ class EDM(RiskMethod):
         flat_buffer.index_copy_(0, flat_index, x.reshape(-1, *shape))
         return x
 
-    def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
-        self._negatives = self.sample_negatives()
-        try:
-            return super().train_step(batch, iteration)
-        finally:
-            self._negatives = None
+    def risk_draws(self, batch: Batch) -> torch.Tensor:
+        """This iteration's SGLD samples [M, E*n, *obs_shape] (:meth:`sample_negatives`)."""
+        return self.sample_negatives()
 
-    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
-        if self._negatives is None:
-            raise RuntimeError("EDM's risks need this iteration's SGLD samples (call train_step)")
+    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None, draws: torch.Tensor) -> torch.Tensor:
+        """R_e with ``draws``, the SGLD samples of :meth:`risk_draws`."""
         m, e, b = batch.actions.shape
         shape = batch.obs.shape[3:]
         n = self.config.negatives_per_env
-        both = torch.cat([batch.obs, self._negatives.reshape(m, e, n, *shape)], 2).reshape(m, e * (b + n), *shape)
+        both = torch.cat([batch.obs, draws.reshape(m, e, n, *shape)], 2).reshape(m, e * (b + n), *shape)
         f = self.policy(both).reshape(m, e, b + n, -1)
         if logit_scale is not None:
             f = f * logit_scale

@@ -33,7 +33,7 @@ class RCAL(BC):
     name = "rcal"
     uses_next_obs = True
 
-    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
+    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None, draws: None) -> torch.Tensor:
         m, e, b = batch.actions.shape
         both = torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, *batch.obs.shape[3:])
         q_both = self.policy(both).reshape(m, e, 2 * b, -1)

@@ -6,6 +6,7 @@ base method's own knobs under ``<base>`` and the IRM knobs under ``irm``.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import field, make_dataclass
 from typing import Any
 
@@ -27,15 +28,16 @@ BASE_METHODS: dict[str, tuple[type[Method], type]] = {
 IRM_SUFFIX = "_irm"
 
 
-def _irm_schema(base: str, base_schema: type) -> type:
-    """``{<base>: <base config>, irm: IRMConfig}``, defined in this module so it pickles to workers."""
+def _irm_schema(base: str, base_schema: type, module: str = __name__) -> type:
+    """``{<base>: <base config>, irm: IRMConfig}``, defined in ``module`` (this one for the built-in
+    methods; a registered method's own, whose import registers it) so that it pickles to workers."""
     schema = make_dataclass(
         f"{base_schema.__name__}IRM",
         [(base, base_schema, field(default_factory=base_schema)),
          ("irm", IRMConfig, field(default_factory=IRMConfig))],
     )
-    schema.__module__ = __name__
-    globals()[schema.__name__] = schema
+    schema.__module__ = module
+    setattr(sys.modules[module], schema.__name__, schema)
     return schema
 
 
@@ -43,6 +45,17 @@ IRM_SCHEMAS: dict[str, type] = {
     f"{name}{IRM_SUFFIX}": _irm_schema(name, schema)
     for name, (cls, schema) in BASE_METHODS.items() if issubclass(cls, RiskMethod)
 }
+
+
+def register(name: str, cls: type[Method], schema: type) -> None:
+    """Add method ``name`` (class ``cls``, config dataclass ``schema``) to the registry, with its
+    ``<name>_irm`` variant when it is a :class:`RiskMethod`: the same as its line in
+    :data:`BASE_METHODS`, for a method defined outside this package (docs/extending.md)."""
+    if name in BASE_METHODS or name in IRM_SCHEMAS:
+        raise ValueError(f"method {name!r} is registered already")
+    BASE_METHODS[name] = (cls, schema)
+    if issubclass(cls, RiskMethod):
+        IRM_SCHEMAS[f"{name}{IRM_SUFFIX}"] = _irm_schema(name, schema, schema.__module__)
 
 
 def registered_methods() -> list[str]:

@@ -57,8 +57,6 @@ class ValueDICE(RiskMethod):
         a = task.n_actions
         self.actor = self.network("actor", task.obs_shape, (a,))
         self.nu = self.network("nu", task.obs_shape, (1,), extra_in=a)
-        self._gumbel_noise: torch.Tensor | None = None
-        self._penalty_points: tuple[torch.Tensor, ...] | None = None
 
     def build_optimisers(self) -> list[MemberAdam]:
         return [adam(self.actor.parameters(), self.config.actor_learning_rate),
@@ -71,39 +69,54 @@ class ValueDICE(RiskMethod):
         """Straight-through Gumbel-softmax actions [..., A] at the configured temperature."""
         return straight_through_gumbel(logits, gumbel, self.config.gumbel_temperature)
 
-    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None) -> torch.Tensor:
-        """-J_e [M, E]; also keeps the policy's (detached) pairs for nu's gradient penalty."""
-        if self._gumbel_noise is None:
-            raise RuntimeError("ValueDICE's risks need this iteration's Gumbel noise (call train_step)")
+    def risk_draws(self, batch: Batch) -> torch.Tensor:
+        """This iteration's Gumbel noise [M, E, 2b, A]: for a0 ~ pi(s) and a' ~ pi(s')."""
+        e, b = batch.actions.shape[1:]
+        return self.gumbel_noise((e, 2 * b, self.task.n_actions))
+
+    def policy_actions(self, batch: Batch, logit_scale: torch.Tensor | None, noise: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy's one-hot actions a0 ~ pi(s) and a' ~ pi(s') [M, E, b, A] under ``noise``, the
+        actor's logits multiplied by ``logit_scale`` (IRMv1's dummy w) where given."""
+        m, e, b = batch.actions.shape
+        states = torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, *batch.obs.shape[3:])
+        logits = self.actor(states).reshape(m, e, 2 * b, -1)
+        if logit_scale is not None:
+            logits = logits * logit_scale
+        actions = self.sample_actions(logits, noise)
+        return actions[:, :, :b], actions[:, :, b:]
+
+    def env_risks(self, batch: Batch, logit_scale: torch.Tensor | None, draws: torch.Tensor) -> torch.Tensor:
+        """-J_e [M, E], the policy's actions drawn with ``draws`` (:meth:`risk_draws`)."""
         gamma = self.config.discount
         m, e, b = batch.actions.shape
         shape = batch.obs.shape[3:]
-        logits = self.actor(torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, *shape)).reshape(m, e, 2 * b, -1)
-        if logit_scale is not None:
-            logits = logits * logit_scale
-        policy_actions = self.sample_actions(logits, self._gumbel_noise)
-        a0, a_next = policy_actions[:, :, :b], policy_actions[:, :, b:]
-        expert_actions = F.one_hot(batch.actions, self.task.n_actions).to(batch.obs.dtype)
+        a0, a_next = self.policy_actions(batch, logit_scale, draws)
         states = torch.cat([batch.obs, batch.next_obs, batch.obs], 2)  # expert, following, initial pairs
-        actions = torch.cat([expert_actions, a_next, a0], 2)
+        actions = torch.cat([self.expert_actions(batch), a_next, a0], 2)
         nu = self.nu(states.reshape(m, 3 * e * b, *shape), actions.reshape(m, 3 * e * b, -1)).reshape(m, e, 3 * b)
         nu_expert, nu_next, nu_initial = nu[:, :, :b], nu[:, :, b:2 * b], nu[:, :, 2 * b:]
         diff = nu_expert - gamma * nu_next
         log_mean_exp = torch.logsumexp(diff, -1) - math.log(b)
         objective = log_mean_exp - (1.0 - gamma) * nu_initial.mean(-1)
-        self._penalty_points = (batch.obs.detach(), batch.next_obs.detach(), expert_actions, a0.detach(), a_next.detach())
         return -objective
 
-    def gradient_penalty(self) -> torch.Tensor:
+    def expert_actions(self, batch: Batch) -> torch.Tensor:
+        """The expert's actions one-hot [M, E, b, A]."""
+        return F.one_hot(batch.actions, self.task.n_actions).to(batch.obs.dtype)
+
+    def gradient_penalty(self, batch: Batch, noise: torch.Tensor) -> torch.Tensor:
         """Per member [M]: mean (||grad nu(s, a)|| - 1)^2, the gradient with respect to both the state and
         the action, at interpolations of the expert and policy pairs (s, a) and (s, a0) and at the
-        policy's next pairs (s', a') (points kept by the last ``env_risks``)."""
-        obs, next_obs, expert, a0, a_next = self._penalty_points
+        policy's next pairs (s', a'), the policy's actions drawn with this iteration's ``noise``."""
+        with torch.no_grad():
+            a0, a_next = self.policy_actions(batch, None, noise)
+        expert = self.expert_actions(batch)
         m, e, b = expert.shape[:3]
-        shape = obs.shape[3:]
+        shape = batch.obs.shape[3:]
         alpha = self.member_draws(torch.rand, (e, b, 1))
         mixed_actions = torch.cat([alpha * expert + (1.0 - alpha) * a0, a_next], 2).reshape(m, 2 * e * b, -1)
-        states = torch.cat([obs, next_obs], 2).reshape(m, 2 * e * b, *shape)  # interpolated states equal s
+        states = torch.cat([batch.obs, batch.next_obs], 2).reshape(m, 2 * e * b, *shape)  # interpolated states equal s
         states.requires_grad_(True)
         mixed_actions.requires_grad_(True)
         nu = self.nu(states, mixed_actions, twice_differentiable=True)
@@ -122,17 +135,13 @@ class ValueDICE(RiskMethod):
         return total
 
     def train_step(self, batch: Batch, iteration: int) -> dict[str, torch.Tensor]:
-        m, e, b = batch.actions.shape
-        self._gumbel_noise = self.gumbel_noise((e, 2 * b, self.task.n_actions))
-        try:
-            actor_loss, risks, metrics = self.risk_objective(batch, iteration)
-            orthogonality = self.orthogonality()
-            actor_loss = actor_loss + self.config.orthogonal_reg * orthogonality
-            gp = self.gradient_penalty()
-            nu_loss = -risks.sum(1) + self.config.nu_grad_penalty * gp
-        finally:
-            self._gumbel_noise = None
-            self._penalty_points = None
+        e = batch.actions.shape[1]
+        noise = self.risk_draws(batch)
+        actor_loss, risks, metrics = self.risk_objective(batch, iteration, noise)
+        orthogonality = self.orthogonality()
+        actor_loss = actor_loss + self.config.orthogonal_reg * orthogonality
+        gp = self.gradient_penalty(batch, noise)
+        nu_loss = -risks.sum(1) + self.config.nu_grad_penalty * gp
         self._step_both(actor_loss, nu_loss)
         metrics.update({f"risk_env{i}": risks[:, i].detach() for i in range(e)})
         metrics.update({"nu_loss": nu_loss.detach(), "grad_penalty": gp.detach(), "orthogonality": orthogonality.detach(),

@@ -17,7 +17,7 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 from icil.data import demos as demo_io
 from icil.methods.base import Method
 from icil.seeding import derive_seed
-from icil.stats import summarise
+from icil.stats import Boot
 from icil.training import Member
 
 ENV = "mimic"
@@ -63,17 +63,17 @@ def member_probabilities(method: Method, observations: np.ndarray, chunk: int = 
     return torch.cat(parts, 1).numpy()
 
 
-def table_markdown(results: pd.DataFrame, synthetic: bool, paper: dict[str, float], n_boot: int,
-                   confidence: float, seed: int, labels: dict[str, str]) -> str:
+def table_markdown(results: pd.DataFrame, synthetic: bool, paper: dict[str, float], boot: Boot,
+                   labels: dict[str, str]) -> str:
     """The MIMIC table: one row per method (mean and bootstrap interval over repetitions) and the
     paper's ICIL row. results: method, repetition, failed, and the :data:`METRICS` columns."""
     dataset = "SYNTHETIC cohort in MIMIC-III's schema (not patient data)" if synthetic else "MIMIC-III v1.4"
-    pct = f"{confidence:.0%}"
+    pct = f"{boot.confidence:.0%}"
     intro = (f"Test environment, every step; mean over repetitions [{pct} percentile-bootstrap interval]. "
              "ACC = accuracy, AUC = ROC AUC, APR = average precision (definitions: docs/mimic.md).")
     lines = [f"# Healthcare experiment (MIMIC-III ventilation): {dataset}", "", intro, "",
              "| method | dataset | ACC | AUC | APR | repetitions |", "|---|---|---|---|---|---|"]
-    summaries = {m: summarise(results, ["method"], m, n_boot, confidence, seed).set_index("method") for m in METRICS}
+    summaries = {m: boot.summarise(results, ["method"], m).set_index("method") for m in METRICS}
     order = list(dict.fromkeys(results.method))
     ours = "synthetic (ours)" if synthetic else "MIMIC-III v1.4 (ours)"
     for method in order:

@@ -25,7 +25,7 @@ OWNER = "_member_adam_packed"
 """Attribute set on a parameter once a :class:`MemberAdam` has made it a view of its flat buffer."""
 
 
-def has_no_tail(p: torch.Tensor) -> bool:
+def fills_whole_pads(p: torch.Tensor) -> bool:
     """True if every member's part of ``p`` [M, ...] holds a multiple of :data:`PAD` elements."""
     return p[0].numel() % PAD == 0
 
@@ -43,8 +43,8 @@ class MemberAdam:
         self.params = list(params)
         if not self.params:
             raise ValueError("MemberAdam needs at least one parameter")
-        self.direct = [p for p in self.params if has_no_tail(p)]
-        self.packed = [p for p in self.params if not has_no_tail(p)]
+        self.direct = [p for p in self.params if fills_whole_pads(p)]
+        self.packed = [p for p in self.params if not fills_whole_pads(p)]
         sizes = [p.numel() for p in self.packed]
         total = sum(sizes)
         self.flat = nn.Parameter(torch.zeros(total + (-total) % PAD))
