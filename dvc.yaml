@@ -60,6 +60,7 @@ stages:
     deps:
       - stages/ebm.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/nn
       - src/icil/parallel.py
       - src/icil/data/members.py
@@ -94,6 +95,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - data/demos/${item.env}.npz
@@ -171,6 +173,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - data/demos/${studies.ablation_env}.npz
@@ -258,6 +261,7 @@ stages:
     deps:
       - stages/ebm.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/nn
       - src/icil/parallel.py
       - src/icil/data/members.py
@@ -293,6 +297,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - runs/noise/${item.n_noise}/demos.npz
@@ -372,6 +377,7 @@ stages:
       - src/icil/envs
       - src/icil/experts.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/nn
       - src/icil/parallel.py
       - src/icil/data/members.py
@@ -417,6 +423,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
@@ -500,6 +507,7 @@ stages:
       - src/icil/envs
       - src/icil/experts.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/nn
       - src/icil/parallel.py
       - src/icil/data/members.py
@@ -545,6 +553,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - runs/setups/${item.machine}/${item.env}/${item.setup}/demos.npz
@@ -761,6 +770,7 @@ stages:
     deps:
       - stages/ebm.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/nn
       - src/icil/parallel.py
       - src/icil/data
@@ -799,6 +809,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - data/demos/${item.env}.npz
       - runs/ebm/${item.env}
@@ -924,6 +935,7 @@ stages:
     deps:
       - stages/mimic_ebm.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/nn
       - src/icil/parallel.py
       - src/icil/data/members.py
@@ -952,6 +964,7 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/ebm.py
+      - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
       - src/icil/mimic/experiment.py
