@@ -155,15 +155,16 @@ stages:
           cache: false
           persist: true
 
-  # Figure 5: ICIL's ablation variants (methods entries with `variant_of: icil`) on one task.
+  # Figure 5: ICIL's ablation variants (methods entries with `variant_of: icil`) on the ablation tasks.
   ablation_train:
     matrix:
+      env: ${studies.ablation_envs}
       method: ${studies.ablation_methods}
     cmd: >-
-      python stages/train.py --env ${studies.ablation_env} --method ${item.method}
-      --demos data/demos/${studies.ablation_env}.npz --ebm runs/ebm/${studies.ablation_env}
-      --out runs/train/${studies.ablation_env}/${item.method}
-      --summary results/train/${studies.ablation_env}/${item.method}.csv --curves results/curves/${studies.ablation_env}/${item.method}.csv
+      python stages/train.py --env ${item.env} --method ${item.method}
+      --demos data/demos/${item.env}.npz --ebm runs/ebm/${item.env}
+      --out runs/train/${item.env}/${item.method}
+      --summary results/train/${item.env}/${item.method}.csv --curves results/curves/${item.env}/${item.method}.csv
     deps:
       - stages/train.py
       - src/icil/results.py
@@ -176,32 +177,33 @@ stages:
       - src/icil/versioned_file.py
       - src/icil/seeding.py
       - src/icil/data/demos.py
-      - data/demos/${studies.ablation_env}.npz
-      - runs/ebm/${studies.ablation_env}
+      - data/demos/${item.env}.npz
+      - runs/ebm/${item.env}
     params:
       - grid.n_traj
       - grid.repetitions
       - grid.seed
       - train
       - methods.${item.method}
-      - envs.${studies.ablation_env}
+      - envs.${item.env}
     outs:
-      - runs/train/${studies.ablation_env}/${item.method}:
+      - runs/train/${item.env}/${item.method}:
           persist: true
-      - results/train/${studies.ablation_env}/${item.method}.csv:
+      - results/train/${item.env}/${item.method}.csv:
           cache: false
           persist: true
-      - results/curves/${studies.ablation_env}/${item.method}.csv:
+      - results/curves/${item.env}/${item.method}.csv:
           cache: false
           persist: true
 
   ablation_evaluate:
     matrix:
+      env: ${studies.ablation_envs}
       method: ${studies.ablation_methods}
     cmd: >-
-      python stages/evaluate.py --env ${studies.ablation_env} --method ${item.method}
-      --model runs/train/${studies.ablation_env}/${item.method} --experts data/experts/${studies.ablation_env}
-      --table3 results/table3/${studies.ablation_env}.json --out results/eval/${studies.ablation_env}/${item.method}.csv
+      python stages/evaluate.py --env ${item.env} --method ${item.method}
+      --model runs/train/${item.env}/${item.method} --experts data/experts/${item.env}
+      --table3 results/table3/${item.env}.json --out results/eval/${item.env}/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
@@ -212,18 +214,18 @@ stages:
       - src/icil/parallel.py
       - src/icil/data/members.py
       - src/icil/seeding.py
-      - runs/train/${studies.ablation_env}/${item.method}
-      - data/experts/${studies.ablation_env}
-      - results/table3/${studies.ablation_env}.json
+      - runs/train/${item.env}/${item.method}
+      - data/experts/${item.env}
+      - results/table3/${item.env}.json
     params:
-      - envs.${studies.ablation_env}
+      - envs.${item.env}
       - spurious
       - evaluate
       - grid.seed
       - experts.random_baseline
       - methods.${item.method}
     outs:
-      - results/eval/${studies.ablation_env}/${item.method}.csv:
+      - results/eval/${item.env}/${item.method}.csv:
           cache: false
           persist: true
 

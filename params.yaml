@@ -194,7 +194,7 @@ report:
   near_expert: 0.9         # claim 2: BC is near the demonstrator in training from this scaled return
 
 studies:                    # appendix F
-  ablation_env: cartpole    # Figure 5: ICIL, these variants and BC
+  ablation_envs: [acrobot, cartpole, lunarlander]   # Figure 5 and claim 3: ICIL, these variants and BC on each
   ablation_methods: [icil_no_inv, icil_no_dyn, icil_no_mi, icil_no_energy]
   noise_env: cartpole       # Figure 7: the number of noise variables at one N_traj
   noise_n_traj: 5

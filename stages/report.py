@@ -86,9 +86,9 @@ def main() -> None:
     figures.plot_scaled_return_vs_ntraj(df, out / "figure3_scaled_test_return.png", boot)
     figures.plot_train_vs_test(df, out / "figure6_train_vs_test.png", cfg.figure6_env, cfg.figure6_methods, boot)
     ablation = ["icil", *studies.ablation_methods, "bc"]
-    ablation_df = read_csvs([evals / studies.ablation_env / f"{m}.csv" for m in studies.ablation_methods])
+    ablation_df = read_csvs([evals / env / f"{m}.csv" for env in studies.ablation_envs for m in studies.ablation_methods])
     with_ablation = pd.concat([df, ablation_df], ignore_index=True)
-    figures.plot_ablation(with_ablation, out / "figure5_ablation.png", studies.ablation_env, ablation, boot)
+    figures.plot_ablation(with_ablation, out / "figure5_ablation.png", studies.ablation_envs, ablation, boot)
     noise_df = read_csvs([Path(args.noise) / str(n) / "eval" / f"{m}.csv"
                           for n in studies.noise_sizes for m in studies.noise_methods])
     figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", boot)
@@ -112,7 +112,7 @@ def main() -> None:
     setup_study.plot_study(study_df, out / "figure_setup_study.png", setups, intervals)
     atomic_write_text(out / "setup_study.md", f"# The set-up study (machine `{study.reference_machine}`)\n\n"
                       + setup_study.study_markdown(study_df, setups, intervals) + "\n")
-    verdicts = (claims.grid_verdicts(df, with_ablation, noise_df, studies.ablation_env, studies.noise_env,
+    verdicts = (claims.grid_verdicts(df, with_ablation, noise_df, studies.ablation_envs, studies.noise_env,
                                      cfg.near_expert, intervals)
                 + setup_study.study_verdicts(study_df, setups, cfg.near_expert, intervals))
     atomic_write_text(out / "claims.md", "# The paper's claims, decided by our runs\n\n"
@@ -122,7 +122,7 @@ def main() -> None:
                       "(N_traj, repetition); see `src/icil/claims.py` for each test.\n\n"
                       + claims.verdicts_markdown(verdicts, figures.env_label))
     plots = {"figure3.csv": plot_data.figure3(df, boot),
-             "figure5.csv": plot_data.figure5(with_ablation, studies.ablation_env, ablation, boot),
+             "figure5.csv": plot_data.figure5(with_ablation, studies.ablation_envs, ablation, boot),
              "figure6.csv": plot_data.figure6(df, cfg.figure6_env, cfg.figure6_methods, boot),
              "figure7.csv": plot_data.figure7(noise_df, boot)}
     for name, table in plots.items():

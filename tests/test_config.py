@@ -58,6 +58,7 @@ def test_repository_params_are_valid() -> None:
     (lambda d: d["studies"]["setup"].update(switches=["paper"]), "studies.setup.switches"),
     (lambda d: d["studies"]["setup"].update(machines=["native", "avx1-torch"]), "studies.setup.machines[1]"),
     (lambda d: d["studies"]["setup"].update(reference_machine="laptop"), "studies.setup.reference_machine"),
+    (lambda d: d["studies"].update(ablation_envs=["cartpole", "pendulum"]), "studies.ablation_envs[1]"),
 ])
 def test_bad_params_name_the_key(tmp_path: Path, edit, key: str) -> None:
     path = write_params(tmp_path, edit)

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from icil import figures
+from icil import figures, plot_data
 from icil.stats import Boot, bootstrap_ci, paired_differences, summarise
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -126,6 +126,14 @@ def test_plot_train_vs_test_skips_absent_methods(df: pd.DataFrame, tmp_path: Pat
     path = tmp_path / "figure6.png"
     figures.plot_train_vs_test(df, path, "cartpole", ["bc", "icil", "bc_irm"], Boot(N_BOOT, 0.95, 0))
     _assert_png(path)
+
+
+def test_the_ablation_has_a_panel_and_a_plot_data_block_per_task(df: pd.DataFrame, tmp_path: Path) -> None:
+    path = tmp_path / "figure5.png"
+    figures.plot_ablation(df, path, ["acrobot", "cartpole"], ["bc", "bc_irm"], Boot(N_BOOT, 0.95, 0))
+    _assert_png(path)
+    data = plot_data.figure5(df, ["acrobot", "cartpole"], ["bc", "bc_irm"], Boot(N_BOOT, 0.95, 0))
+    assert set(data["panel"]) == {"Acrobot", "CartPole"} and len(data) == 2 * 2 * len(N_TRAJS)
 
 
 def test_plot_train_vs_test_without_data_raises(df: pd.DataFrame, tmp_path: Path) -> None:

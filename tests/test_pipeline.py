@@ -41,7 +41,8 @@ def control_stages(params) -> set[str]:
     envs, methods, studies = list(params.grid.envs), list(params.grid.methods), params.studies
     return ({f"{s}@{e}" for s in ("experts", "demos", "ebm") for e in envs}
             | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods}
-            | {f"ablation_{s}@{m}" for s in ("train", "evaluate") for m in studies.ablation_methods}
+            | {f"ablation_{s}@{e}-{m}" for s in ("train", "evaluate") for e in studies.ablation_envs
+               for m in studies.ablation_methods}
             | {f"noise_{s}@{n}" for s in ("demos", "ebm") for n in studies.noise_sizes}
             | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
                for m in studies.noise_methods}

@@ -145,16 +145,16 @@ def icil_degrades_least(df: pd.DataFrame, env: str, setup: str, boot: Boot) -> V
     return Verdict("icil_degrades_least", env, setup, _worst(verdicts), "; ".join(parts))
 
 
-def grid_verdicts(grid: pd.DataFrame, ablation: pd.DataFrame, noise: pd.DataFrame, ablation_env: str,
+def grid_verdicts(grid: pd.DataFrame, ablation: pd.DataFrame, noise: pd.DataFrame, ablation_envs: list[str],
                   noise_env: str, near_expert: float, boot: Boot) -> list[Verdict]:
-    """The claims on the main grid (set-up ``grid``): 1 and 2 on every task of ``grid``, 3 on the
-    ablation study's rows (with ICIL and its variants), 4 on the noise study's."""
+    """The claims on the main grid (set-up ``grid``): 1 and 2 on every task of ``grid``, 3 on each
+    ablation task's rows (with ICIL and its variants), 4 on the noise study's."""
     out = []
     for env in sorted(grid["env"].unique()):
         part = grid[grid["env"] == env]
         out += [icil_above_baselines(part, env, "grid", boot),
                 bc_train_high_test_low(part, env, "grid", near_expert, boot)]
-    out.append(inv_removal_hurts_most(ablation[ablation["env"] == ablation_env], ablation_env, "grid", boot))
+    out += [inv_removal_hurts_most(ablation[ablation["env"] == env], env, "grid", boot) for env in ablation_envs]
     out.append(icil_degrades_least(noise, noise_env, "grid (noise study)", boot))
     return out
 

@@ -289,7 +289,7 @@ class AtariExperimentConfig:
 class StudiesConfig:
     """Appendix F: the ablation (Figure 5) and noise-size (Figure 7) studies, and the set-up study."""
 
-    ablation_env: str = "cartpole"
+    ablation_envs: list[str] = bounded(["cartpole"], doc="tasks of the ablation study (Figure 5, claim 3), each with every variant")
     ablation_methods: list[str] = bounded([],
                                           doc="variants trained beside the grid's methods (Figure 5 adds icil and bc)")
     noise_env: str = "cartpole"

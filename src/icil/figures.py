@@ -237,21 +237,28 @@ def plot_train_vs_test(df: pd.DataFrame, path: str | os.PathLike, env: str, meth
         fig.legend(handles, labels, loc="outside right center", frameon=False)
 
 
-def plot_ablation(df: pd.DataFrame, path: str | os.PathLike, env: str, methods: Sequence[str],
+def plot_ablation(df: pd.DataFrame, path: str | os.PathLike, envs: Sequence[str], methods: Sequence[str],
                   boot: Boot = Boot()) -> None:
-    """Figure 5: scaled test return against ``n_traj`` for ICIL, each ablated variant and BC on one env."""
-    rows = df[(df["env"] == env) & df["method"].isin(methods) & (df["split"] == "test")]
+    """Figure 5: scaled test return against ``n_traj`` for ICIL, each ablated variant and BC, one panel per env."""
+    rows = df[df["env"].isin(envs) & df["method"].isin(methods) & (df["split"] == "test")]
     if rows.empty:
-        raise ValueError(f"no test rows for env {env!r} and methods {list(methods)}")
-    summary = boot.summarise(rows, ["method", "n_traj"], VALUE)
-    with _png_figure(path, 1, (6.4, 4.0)) as (fig, (ax,)):
+        raise ValueError(f"no test rows for envs {list(envs)} and methods {list(methods)}")
+    summary = boot.summarise(rows, ["env", "method", "n_traj"], VALUE)
+    panels = ordered(summary["env"], ENV_LABELS)
+    with _png_figure(path, len(panels), (4.0 * len(panels) + 1.6, 3.8)) as (fig, axes):
         band_caption(fig, summary, boot.confidence)
-        for method in dict.fromkeys(methods):
-            part = summary[summary["method"] == method]
-            if not part.empty:
-                draw_band(ax, part, method)
-        _finish_panel(fig, ax, f"{env_label(env)}: ablation of ICIL's loss", summary["n_traj"].unique(), XLABEL,
-                      YLABEL_TEST)
+        for ax, env in zip(axes, panels):
+            env_summary = summary[summary["env"] == env]
+            for method in dict.fromkeys(methods):
+                part = env_summary[env_summary["method"] == method]
+                if not part.empty:
+                    draw_band(ax, part, method)
+            reference_lines(ax)
+            ax.set_title(f"{env_label(env)}: ablation of ICIL's loss")
+            ax.set_xticks(sorted(env_summary["n_traj"].unique()))
+        axes[0].set_ylabel(YLABEL_TEST)
+        fig.supxlabel(XLABEL)
+        fig.legend(*legend_entries(axes), loc="outside right center", frameon=False)
 
 
 def plot_noise_size(df: pd.DataFrame, path: str | os.PathLike, boot: Boot = Boot()) -> None:

@@ -159,6 +159,10 @@ def _cross_check(p: Params) -> None:
         for i, method in enumerate(getattr(p.studies, key)):
             if method not in p.methods:
                 raise ConfigError(f"params.yaml key 'studies.{key}[{i}]': {method!r} has no section under 'methods'")
+    for i, env in enumerate(p.studies.ablation_envs):
+        if env not in p.grid.envs:
+            raise ConfigError(f"params.yaml key 'studies.ablation_envs[{i}]': {env!r} is not a task of grid.envs "
+                              f"{list(p.grid.envs)} (its demonstrations and energy models come from the grid)")
     _check_atari(p)
     _check_setup_study(p)
     for i, n in enumerate(p.grid.n_traj):

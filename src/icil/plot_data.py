@@ -33,11 +33,11 @@ def figure3(df: pd.DataFrame, boot: Boot) -> pd.DataFrame:
     return _labelled(summary, summary["env"].map(env_label))
 
 
-def figure5(df: pd.DataFrame, env: str, methods: Sequence[str], boot: Boot) -> pd.DataFrame:
-    """Scaled test return against N_traj for ICIL, its ablated variants and BC on one task."""
-    rows = df[(df["env"] == env) & df["method"].isin(methods) & (df["split"] == "test")]
-    summary = boot.summarise(rows, ["method", "n_traj"], VALUE)
-    return _labelled(summary, env_label(env))
+def figure5(df: pd.DataFrame, envs: Sequence[str], methods: Sequence[str], boot: Boot) -> pd.DataFrame:
+    """Scaled test return against N_traj for ICIL, its ablated variants and BC on each ablation task."""
+    rows = df[df["env"].isin(envs) & df["method"].isin(methods) & (df["split"] == "test")]
+    return pd.concat([_labelled(boot.summarise(rows[rows["env"] == env], ["method", "n_traj"], VALUE), env_label(env))
+                      for env in envs], ignore_index=True)
 
 
 def figure6(df: pd.DataFrame, env: str, methods: Sequence[str], boot: Boot) -> pd.DataFrame:

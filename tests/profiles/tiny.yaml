@@ -28,6 +28,7 @@ evaluate:
 report:
   n_boot: 100
 studies:
+  ablation_envs: [cartpole]
   ablation_methods: [icil_no_inv]
   noise_n_traj: 1
   noise_sizes: [3, 6]
