@@ -24,7 +24,7 @@ repro: install
 	dvc repro
 
 test: install  # the end-to-end module on one worker, every other file on the rest
-	pytest -n auto --dist loadfile
+	pytest -n auto --dist loadfile --durations=15
 
 UI_HOST ?= 127.0.0.1
 UI_PORT ?= 5000
