@@ -120,7 +120,7 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
 def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: Path) -> None:
     """A clone holds dvc.lock and the small results but none of the large outputs: `dvc repro --dry
     --allow-missing` reports the committed results as up to date (plain `--dry` cannot hash the absent
-    upstream outputs, DVC #9021), `dvc status` names the stages a changed key would re-run, and a changed
+    upstream outputs, treeverse/dvc#9818), `dvc status` names the stages a changed key would re-run, and a changed
     report key rebuilds the reports from `results/` alone, training nothing."""
     root, _ = repo
     run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock", "metrics", "reports", "results"], root)
