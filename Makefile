@@ -23,8 +23,12 @@ repro: install
 	python -m icil.params params.yaml
 	dvc repro
 
-test: install  # the end-to-end module on one worker, every other file on the rest
+ENGINE_TESTS = tests/test_methods_contract.py tests/test_training.py tests/test_baselines.py tests/test_icil.py \
+	tests/test_image_networks.py tests/test_accel.py tests/test_ebm.py
+
+test: install  # the whole suite (end-to-end modules first), then the engine's tests with our CPU operators off
 	pytest -n auto --dist loadfile --durations=15
+	ICIL_OPERATORS=torch pytest -q -n auto --dist loadfile $(ENGINE_TESTS)
 
 UI_HOST ?= 127.0.0.1
 UI_PORT ?= 5000
