@@ -127,7 +127,7 @@ def main() -> None:
              "figure7.csv": plot_data.figure7(noise_df, boot)}
     for name, table in plots.items():
         atomic_write_text(out / "plots" / name, table.to_csv(index=False))
-    write_json(out / "metrics.json", figures.summary_metrics(df, boot))
+    write_json(out / "metrics.json", figures.summary_metrics(df))
     atomic_write_text(out / "summary.csv", figures.summary_table(with_ablation, boot).to_csv(index=False))
     with stage_run(params.tracking.enabled, repo_root(), "report", "report", {},
                    params.tracking.experiment_prefix) as tracker:

@@ -179,7 +179,7 @@ def test_summary_markdown(df: pd.DataFrame) -> None:
 
 
 def test_summary_metrics_are_two_headline_numbers_per_slice(df: pd.DataFrame) -> None:
-    metrics = figures.summary_metrics(df, Boot(N_BOOT, 0.95, 0))
+    metrics = figures.summary_metrics(df)
     json.dumps(metrics, allow_nan=False)
     assert {k for e in metrics.values() for v in e.values() for k in v} == {"test_return", "test_return_ntraj20"}
     test = df[(df["split"] == "test") & ~df["failed"]]
@@ -193,7 +193,7 @@ def test_summary_metrics_are_two_headline_numbers_per_slice(df: pd.DataFrame) ->
 
 def test_summary_metrics_all_failed_slice_is_none(df: pd.DataFrame) -> None:
     broken = df.assign(failed=df["failed"] | ((df["env"] == "cartpole") & (df["n_traj"] == 20)))
-    leaf = figures.summary_metrics(broken, Boot(N_BOOT, 0.95, 0))["cartpole"]["bc"]
+    leaf = figures.summary_metrics(broken)["cartpole"]["bc"]
     assert leaf["test_return_ntraj20"] is None and leaf["test_return"] is not None
     assert "n/a" in figures.summary_markdown(broken, Boot(N_BOOT, 0.95, 0))
 

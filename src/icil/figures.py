@@ -436,9 +436,7 @@ def comparison_markdown(
     return "\n".join(lines)
 
 
-def summary_metrics(
-    df: pd.DataFrame, boot: Boot = Boot()
-) -> dict:
+def summary_metrics(df: pd.DataFrame) -> dict:
     """DVC's headline metrics ``{env: {method: {"test_return": ..., "test_return_ntraj<k>": ...}}}``:
     the mean scaled test return over every member of the slice and at its largest N_traj (4 decimals,
     ``None`` where every member failed). The cells with their intervals: :func:`summary_table`."""
