@@ -141,6 +141,22 @@ def test_valuedice_orthogonality_penalises_off_diagonal_gram_entries() -> None:
     torch.testing.assert_close(method.orthogonality().detach(), expected, rtol=1e-5, atol=1e-6)
 
 
+def test_valuedice_gradient_penalty_stays_finite_where_nu_is_flat() -> None:
+    """Every ReLU of member 0's nu off (nu constant, its gradient exactly 0): the penalty is
+    (||eps|| - 1)^2 as in the reference code and its derivative is finite, so a training step leaves
+    nu's weights finite (without the eps the norm's derivative at 0 turned them to NaN)."""
+    method: ValueDICE = build_method("valuedice", default_config("valuedice"), TASK, TrainConfig(), [1, 2])
+    with torch.no_grad():
+        method.nu.mlp.linears[0].bias[0] = -100.0
+    batch = random_batch(m=2)
+    penalty = method.gradient_penalty(batch, method.risk_draws(batch))
+    assert torch.isfinite(penalty).all() and penalty[0].item() == pytest.approx(1.0, abs=1e-5)
+    grads = torch.autograd.grad(penalty.sum(), list(method.nu.parameters()), allow_unused=True)
+    assert all(g is None or torch.isfinite(g).all() for g in grads)
+    method.train_step(batch, 0)
+    assert all(torch.isfinite(p).all() for p in method.nu.parameters())
+
+
 def test_valuedice_nu_and_actor_use_their_own_learning_rates() -> None:
     cfg = default_config("valuedice")
     method: ValueDICE = build_method("valuedice", cfg, TASK, TrainConfig(), [1, 2])

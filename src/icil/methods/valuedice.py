@@ -121,7 +121,11 @@ class ValueDICE(RiskMethod):
         mixed_actions.requires_grad_(True)
         nu = self.nu(states, mixed_actions, twice_differentiable=True)
         grad_s, grad_a = torch.autograd.grad(nu.sum(), [states, mixed_actions], create_graph=True)
-        sq = grad_s.pow(2).reshape(m, 2 * e * b, -1).sum(-1) + grad_a.pow(2).sum(-1)
+        # As the reference code: float32's eps added to the gradient before its norm, so that the norm
+        # stays differentiable where nu is flat (a zero gradient, e.g. every ReLU off, has an infinite
+        # derivative of its norm and turns nu's weights to NaN).
+        eps = torch.finfo(torch.float32).eps
+        sq = (grad_s + eps).pow(2).reshape(m, 2 * e * b, -1).sum(-1) + (grad_a + eps).pow(2).sum(-1)
         return (sq.sqrt() - 1.0).pow(2).mean(-1)
 
     def orthogonality(self) -> torch.Tensor:
