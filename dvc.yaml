@@ -615,6 +615,47 @@ stages:
           cache: false
           persist: true
 
+  # The set-up study: the switches that change only the test environment (studies.setup.test_switches) have no
+  # data or training of their own: the members of studies.setup.test_switch_base, evaluated under the switch.
+  test_switch_evaluate:
+    matrix:
+      machine: ${studies.setup.machines}
+      env: ${studies.setup.envs}
+      setup: ${studies.setup.test_switches}
+      method: ${studies.setup.switch_methods}
+    cmd: >-
+      python -m icil.machine ${item.machine} stages/evaluate.py --env ${item.env} --method ${item.method}
+      --model runs/setups/${item.machine}/${item.env}/${studies.setup.test_switch_base}/train/${item.method}
+      --experts data/experts/${item.env} --table3 results/table3/${item.env}.json --setup ${item.setup}
+      --set 'evaluate.train_split_envs=[${item.env}]' --out results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv
+    deps:
+      - stages/evaluate.py
+      - src/icil/machine.py
+      - src/icil/evaluation.py
+      - src/icil/envs
+      - src/icil/experts.py
+      - src/icil/methods
+      - src/icil/nn
+      - src/icil/parallel.py
+      - src/icil/data/members.py
+      - src/icil/seeding.py
+      - runs/setups/${item.machine}/${item.env}/${studies.setup.test_switch_base}/train/${item.method}
+      - data/experts/${item.env}
+      - results/table3/${item.env}.json
+    params:
+      - envs.${item.env}
+      - spurious
+      - studies.setup.setups.${item.setup}
+      - studies.setup.test_switch_base
+      - evaluate
+      - grid.seed
+      - experts.random_baseline
+      - methods.${item.method}
+    outs:
+      - results/setups/${item.machine}/${item.env}/${item.setup}/eval/${item.method}.csv:
+          cache: false
+          persist: true
+
   report:
     cmd: >-
       python stages/report.py --eval results/eval --noise results/noise --ebm results/ebm --train results/train

@@ -211,8 +211,10 @@ studies:                    # appendix F
       horizon_5: {next_state_horizon: 5}
     compared: [paper, released]      # each with every method of compared_methods
     compared_methods: [bc, bc_irm, icil, icil_released]
-    switches: [env_index, orthogonal_test, state_noise, horizon_5]   # the paper's set-up with one switch on
-    switch_methods: [bc, icil]
+    switches: [env_index, state_noise, horizon_5]   # the paper's set-up with one switch on, each trained anew
+    test_switches: [orthogonal_test]   # switches of the test environment only: test_switch_base's members
+    test_switch_base: paper
+    switch_methods: [bc, icil]          # under switches and test_switches
     machines: [native, lower-torch]  # the study once per machine: native, and one CPU capability lower
     reference_machine: native        # with our operators off (the cross-machine reproduction)
 

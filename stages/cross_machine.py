@@ -19,7 +19,7 @@ def main() -> None:
                          f"got {study.machines}")
     machines = (study.reference_machine, next(m for m in study.machines if m != study.reference_machine))
     boot = Boot(cfg.n_boot, cfg.confidence, cfg.seed)
-    setups = [*study.compared, *study.switches]
+    setups = setup_study.study_setups(study)
     tables = {m: setup_study.read_study(Path(args.setups), m, study) for m in machines}
     cells = setup_study.compare_machines(tables[machines[0]], tables[machines[1]], boot)
     verdicts = {m: setup_study.study_verdicts(t, setups, cfg.near_expert, boot) for m, t in tables.items()}

@@ -107,7 +107,7 @@ def main() -> None:
                       + figures.energy_term_markdown(energy_term_rows(
                           Path(args.train), grid.envs, ["icil", *studies.ablation_methods], with_ablation)) + "\n")
     study, intervals = studies.setup, boot
-    setups = [*study.compared, *study.switches]
+    setups = setup_study.study_setups(study)
     study_df = setup_study.read_study(Path(args.setups), study.reference_machine, study)
     setup_study.plot_study(study_df, out / "figure_setup_study.png", setups, intervals)
     atomic_write_text(out / "setup_study.md", f"# The set-up study (machine `{study.reference_machine}`)\n\n"

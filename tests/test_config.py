@@ -56,6 +56,12 @@ def test_repository_params_are_valid() -> None:
     (lambda d: d["studies"]["setup"].update(compared=["paper", "relesed"]), "studies.setup.compared[1]"),
     (lambda d: d["studies"]["setup"].update(switch_methods=["bc", "gail"]), "studies.setup.switch_methods[1]"),
     (lambda d: d["studies"]["setup"].update(switches=["paper"]), "studies.setup.switches"),
+    (lambda d: d["studies"]["setup"].update(test_switches=["env_index"], switches=["state_noise"]),
+     "studies.setup.test_switches[0]"),  # the index feature changes the training data
+    (lambda d: d["studies"]["setup"].update(test_switches=["orthogonal_test", "paper"]), "studies.setup.test_switches"),
+    (lambda d: d["studies"]["setup"].update(test_switches=["orthogonal_tset"]), "studies.setup.test_switches[0]"),
+    (lambda d: d["studies"]["setup"].update(test_switch_base="env_index"), "studies.setup.test_switch_base"),
+    (lambda d: d["studies"]["setup"].update(switch_methods=["bc", "edm"]), "studies.setup.switch_methods"),
     (lambda d: d["studies"]["setup"].update(machines=["native", "avx1-torch"]), "studies.setup.machines[1]"),
     (lambda d: d["studies"]["setup"].update(reference_machine="laptop"), "studies.setup.reference_machine"),
     (lambda d: d["studies"].update(ablation_envs=["cartpole", "pendulum"]), "studies.ablation_envs[1]"),

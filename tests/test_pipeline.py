@@ -70,8 +70,11 @@ def test_full_repro_runs_every_control_task_stage(repo: tuple[Path, str]) -> Non
 
 
 def study_stages(study, kind: str) -> set[str]:
-    """The set-up study's stage names: `setup_<kind>` and `switch_<kind>` (kind = data | train | evaluate)."""
+    """The set-up study's stage names: `setup_<kind>` and `switch_<kind>` (kind = data | train | evaluate),
+    and `test_switch_evaluate` (the test switches have no data or training of their own)."""
     groups = {"setup": (study.compared, study.compared_methods), "switch": (study.switches, study.switch_methods)}
+    if kind == "evaluate":
+        groups["test_switch"] = (study.test_switches, study.switch_methods)
     return {f"{group}_{kind}@{machine}-{env}-{setup}" + (f"-{method}" if kind != "data" else "")
             for group, (setups, methods) in groups.items() for machine in study.machines for env in study.envs
             for setup in setups for method in (methods if kind != "data" else [None])}
@@ -96,7 +99,13 @@ def test_setup_study_runs_on_both_machines_and_compares_them(repo: tuple[Path, s
     assert all(s in claims for s in ("| grid |", "| released |"))
     cross = (root / "reports/cross_machine.md").read_text()
     assert "`native` against `lower-torch`" in cross and "cells' intervals overlap" in cross
-    cells = 1 * 2 * 2 * 2  # set-ups x methods x splits x N_traj
+    # a test switch evaluates the base set-up's members: in the training environment, the same returns
+    test_switch = pd.read_csv(root / "results/setups/native/cartpole/released_factor_test/eval/bc.csv")
+    released = pd.read_csv(root / "results/setups/native/cartpole/released/eval/bc.csv")
+    assert set(test_switch.split) == {"test", "train"}
+    assert (test_switch[test_switch.split == "train"].scaled_return.to_numpy()
+            == released[released.split == "train"].scaled_return.to_numpy()).all()
+    cells = (1 * 2 + 1 * 1) * 2 * 2  # (set-ups x methods + test switches x switch methods) x splits x N_traj
     assert OmegaConf.load(root / "reports/cross_machine.json").cells == cells
 
 

@@ -144,6 +144,10 @@ class SpuriousConfig:
     next_state_horizon: int = bounded(1, ge=1, doc="released code: next observation h steps ahead, every h-th step kept (5)")
 
 
+TEST_ENVIRONMENT_KEYS = ("test_factor_low", "test_factor_high", "orthogonal_test_matrix")
+"""The `spurious` keys only the test environment reads (demonstrations, energy models and training do not)."""
+
+
 @dataclass
 class ExpertAgentConfig:
     """The expert of one task (an SB3 agent trained on the raw state, or a given .zip)."""
@@ -268,7 +272,10 @@ class SetupStudyConfig:
     compared: list[str] = bounded([], doc="set-ups trained with every method of `compared_methods`")
     compared_methods: list[str] = bounded([], doc="methods under the `compared` set-ups")
     switches: list[str] = bounded([], doc="set-ups trained with the methods of `switch_methods`")
-    switch_methods: list[str] = bounded([], doc="methods under the `switches` set-ups")
+    switch_methods: list[str] = bounded([], doc="methods under the `switches` and `test_switches` set-ups")
+    test_switches: list[str] = bounded([], doc="set-ups that change only the test environment: the "
+                                       "`test_switch_base` set-up's members, evaluated under them")
+    test_switch_base: str = bounded("paper", doc="the `compared` set-up whose members the `test_switches` reuse")
     machines: list[str] = bounded(["native"], doc="<capability>-<operators> (or `native`) the study runs under")
     reference_machine: str = bounded("native", doc="the machine the report's figure and verdicts use")
 

@@ -8,7 +8,7 @@ imports the other's caller.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,9 @@ from icil.config import (
     MimicConfig,
     ReportConfig,
     RuntimeConfig,
+    SetupStudyConfig,
     SpuriousConfig,
+    TEST_ENVIRONMENT_KEYS,
     StudiesConfig,
     TrackingConfig,
     TrainConfig,
@@ -123,6 +125,7 @@ def load_params(path: Path | str = "params.yaml", overrides: list[str] | None = 
 def _validated(data: dict[str, Any], setup: str | None) -> Params:
     """The params of the plain containers ``data``, every section and cross-check validated."""
     setups = ((data.get("studies") or {}).get("setup") or {}).get("setups") or {}
+    file_spurious = dict(data.get("spurious") or {})
     if setup is not None:
         if setup not in setups:
             raise ConfigError(f"params.yaml key 'studies.setup.setups.{setup}': unknown set-up (have {sorted(setups)})")
@@ -132,9 +135,8 @@ def _validated(data: dict[str, Any], setup: str | None) -> Params:
         raise ConfigError(f"params.yaml key '{unknown[0]}': unknown section "
                           f"(known: {sorted([*SECTIONS, *FREE_SECTIONS])})")
     parsed = {name: parse_section(data.get(name), schema, name) for name, schema in SECTIONS.items()}
-    for name, changes in setups.items():
-        parse_section({**(data.get("spurious") or {}), **(changes or {})}, SpuriousConfig,
-                      f"studies.setup.setups.{name}")
+    setup_spurious = {name: parse_section({**file_spurious, **(changes or {})}, SpuriousConfig,
+                                          f"studies.setup.setups.{name}") for name, changes in setups.items()}
     envs = {k: parse_section(v, EnvConfig, f"envs.{k}") for k, v in (data.get("envs") or {}).items()}
     methods, kinds = {}, {}
     for name, raw in (data.get("methods") or {}).items():
@@ -143,6 +145,7 @@ def _validated(data: dict[str, Any], setup: str | None) -> Params:
         methods[name] = parse_section(section, method_schema(kinds[name], f"methods.{name}"), f"methods.{name}")
     params = Params(envs=envs, methods=methods, method_kinds=kinds, **parsed)
     _cross_check(params)
+    _check_test_switches(params.studies.setup, setup_spurious)
     return params
 
 
@@ -200,15 +203,18 @@ def _check_setup_study(p: Params) -> None:
         if env not in p.envs or env not in p.experts.agents:
             raise ConfigError(f"params.yaml key '{key}.envs[{i}]': {env!r} needs sections under 'envs' and "
                               "'experts.agents'")
-    for group in ("compared", "switches"):
+    for group in ("compared", "switches", "test_switches"):
         for i, name in enumerate(getattr(study, group)):
             if name not in study.setups:
                 raise ConfigError(f"params.yaml key '{key}.{group}[{i}]': {name!r} is not a set-up of "
                                   f"'{key}.setups' (have {sorted(study.setups)})")
-    both = sorted(set(study.compared) & set(study.switches))
-    if both:
-        raise ConfigError(f"params.yaml key '{key}.switches': {both[0]!r} is also in '{key}.compared' "
-                          "(their outputs would collide)")
+    groups = ("compared", "switches", "test_switches")
+    for i, later in enumerate(groups):
+        for earlier in groups[:i]:
+            both = sorted(set(getattr(study, earlier)) & set(getattr(study, later)))
+            if both:
+                raise ConfigError(f"params.yaml key '{key}.{later}': {both[0]!r} is also in '{key}.{earlier}' "
+                                  "(their outputs would collide)")
     for group in ("compared_methods", "switch_methods"):
         for i, method in enumerate(getattr(study, group)):
             if method not in p.methods:
@@ -267,3 +273,30 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def training_keys(spec: SpuriousConfig) -> dict[str, Any]:
+    """The keys of ``spec`` that the demonstrations, energy models or training read."""
+    return {k: v for k, v in asdict(spec).items() if k not in TEST_ENVIRONMENT_KEYS}
+
+
+def _check_test_switches(study: SetupStudyConfig, spurious: dict[str, SpuriousConfig]) -> None:
+    """Each test switch must train exactly as ``test_switch_base``: its members are that set-up's."""
+    key = "studies.setup"
+    if not study.test_switches:
+        return
+    base = study.test_switch_base
+    if base not in study.compared:
+        raise ConfigError(f"params.yaml key '{key}.test_switch_base': {base!r} is not one of '{key}.compared' "
+                          f"{study.compared} (the test switches reuse its trained members)")
+    missing = [m for m in study.switch_methods if m not in study.compared_methods]
+    if missing:
+        raise ConfigError(f"params.yaml key '{key}.switch_methods': {missing[0]!r} is not trained under "
+                          f"'{key}.test_switch_base' {base!r} (not in '{key}.compared_methods')")
+    base_training = training_keys(spurious[base])
+    for i, name in enumerate(study.test_switches):
+        changed = sorted(k for k, v in training_keys(spurious[name]).items() if base_training[k] != v)
+        if changed:
+            raise ConfigError(f"params.yaml key '{key}.test_switches[{i}]': {name!r} trains differently from "
+                              f"{base!r} (spurious.{changed[0]}); only {list(TEST_ENVIRONMENT_KEYS)} may differ, "
+                              f"else list it under '{key}.switches'")

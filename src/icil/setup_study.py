@@ -1,6 +1,6 @@
 """The set-up study's results: reading them, its figure and tables, and the cross-machine comparison.
 
-The study's stages (dvc.yaml `setup_*`, `switch_*`) write one evaluation CSV per
+The study's stages (dvc.yaml `setup_*`, `switch_*`, `test_switch_evaluate`) write one evaluation CSV per
 ``results/setups/<machine>/<env>/<set-up>/eval/<method>.csv``; :func:`read_study` gathers one machine's
 into a table with ``setup`` and ``machine`` columns.
 """
@@ -20,9 +20,15 @@ VALUE = "scaled_return"
 CELL = ["env", "setup", "method", "split", "n_traj"]
 
 
+def study_setups(study: SetupStudyConfig) -> list[str]:
+    """Every set-up of the study: the compared ones, then the switches, then the test switches."""
+    return [*study.compared, *study.switches, *study.test_switches]
+
+
 def cells(study: SetupStudyConfig) -> list[tuple[str, str, str]]:
-    """Every (env, set-up, method) the study trains, compared set-ups first."""
-    groups = [(study.compared, study.compared_methods), (study.switches, study.switch_methods)]
+    """Every (env, set-up, method) the study evaluates, compared set-ups first."""
+    groups = [(study.compared, study.compared_methods), (study.switches, study.switch_methods),
+              (study.test_switches, study.switch_methods)]
     return [(env, setup, method) for env in study.envs for setups, methods in groups
             for setup in setups for method in methods]
 
@@ -33,7 +39,7 @@ def read_study(root: Path, machine: str, study: SetupStudyConfig) -> pd.DataFram
     for env, setup, method in cells(study):
         path = root / machine / env / setup / "eval" / f"{method}.csv"
         if not path.exists():
-            raise SystemExit(f"error: set-up study output not found: {path} (run `dvc repro setup_evaluate switch_evaluate`)")
+            raise SystemExit(f"error: set-up study output not found: {path} (run `dvc repro setup_evaluate switch_evaluate test_switch_evaluate`)")
         frames.append(pd.read_csv(path).assign(setup=setup, machine=machine))
     if not frames:
         raise SystemExit("error: params.yaml key 'studies.setup': the study has no cells")

@@ -35,10 +35,15 @@ studies:
   noise_methods: [edm, icil]    # EDM's only stage path; ICIL for the study's claims
   setup:                    # both machines, one set-up, on CartPole (the switch stages are the same scripts)
     envs: [cartpole]
+    setups:                 # released's training, the paper's U(low, high) test factors: a test switch
+      released_factor_test: {orthogonal_test_matrix: false, env_index_feature: true, state_noise_std: 0.001,
+                             next_state_horizon: 5}
     compared: [released]
     compared_methods: [bc, icil]
     switches: []
-    switch_methods: []
+    test_switches: [released_factor_test]
+    test_switch_base: released
+    switch_methods: [bc]
 mimic:                      # a synthetic cohort of ~70 stays in the demo's file style
   methods: [bc, icil]
   repetitions: 2
