@@ -8,7 +8,8 @@ checkpoint toward the same ``total_timesteps``; ``steps_this_call`` bounds one c
 learning-rate and clip-range schedules are linear over the whole budget, as in the zoo, whichever
 call runs a step (they read the model's step count, not one call's progress).
 
-``python -m icil.atari_expert --env BeamRiderNoFrameskip-v4 --out <folder>`` trains (or continues).
+``python -m icil.atari_expert --env BeamRiderNoFrameskip-v4 --out <folder>`` trains (or continues), on CUDA
+when torch sees a GPU (``--device``); ``--threads`` sets torch's CPU threads (1 by default).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ class AtariExpertRun:
     steps_this_call: int | None = None  # None: to the end of the budget
     seed: int = 0
     n_envs: int = ZOO_N_ENVS
+    device: str = "cpu"  # a torch device name: cpu or cuda
+    threads: int = 1  # torch's intra-op threads on the CPU
 
 
 SCHEDULES = ("learning_rate", "lr_schedule", "clip_range")
@@ -89,7 +92,7 @@ def train(run: AtariExpertRun) -> dict:
 
     from icil.experts import quiet_logger, safe_custom_objects
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(run.threads)
     run.out.mkdir(parents=True, exist_ok=True)
     env = make_env(run.env_id, run.n_envs, run.seed)
     checkpoint, progress_file = run.out / CHECKPOINT, run.out / PROGRESS
@@ -101,10 +104,10 @@ def train(run: AtariExpertRun) -> dict:
     if checkpoint.exists():
         # a resumed checkpoint runs no code it carries
 
-        model = PPO.load(str(checkpoint), env=env, device="cpu", learning_rate=lr, clip_range=clip,
+        model = PPO.load(str(checkpoint), env=env, device=run.device, learning_rate=lr, clip_range=clip,
                          custom_objects=safe_custom_objects(checkpoint, PPO))
     else:
-        model = PPO("CnnPolicy", env, seed=run.seed, device="cpu", verbose=0,
+        model = PPO("CnnPolicy", env, seed=run.seed, device=run.device, verbose=0,
                     **{**ZOO_ATARI_PPO, "learning_rate": lr, "clip_range": clip})
     lr.model = clip.model = model
     model.set_logger(quiet_logger())
@@ -155,8 +158,15 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=100_000)
     parser.add_argument("--steps-this-call", type=int, default=None, help="stop this call after about this many")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                        help="auto: cuda when torch sees a GPU, else cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch's intra-op threads on the CPU")
     args = parser.parse_args()
-    train(AtariExpertRun(args.env, args.out, args.timesteps, args.checkpoint_every, args.steps_this_call, args.seed))
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: torch sees no GPU on this machine")
+    device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    train(AtariExpertRun(args.env, args.out, args.timesteps, args.checkpoint_every, args.steps_this_call, args.seed,
+                         device=device, threads=args.threads))
 
 
 if __name__ == "__main__":
