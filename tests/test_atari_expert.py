@@ -11,7 +11,7 @@ pytest.importorskip("ale_py")
 
 from stable_baselines3 import PPO  # noqa: E402
 
-from icil.atari_expert import CHECKPOINT, PROGRESS, ZOO_ATARI_PPO, AtariExpertRun, train  # noqa: E402
+from icil.atari_expert import CHECKPOINT, PROGRESS, ZOO_ATARI_PPO, AtariExpertRun, pin, train  # noqa: E402
 
 
 def test_training_resumes_from_its_checkpoint_on_the_whole_budgets_schedule(tmp_path: Path) -> None:
@@ -31,3 +31,11 @@ def test_training_resumes_from_its_checkpoint_on_the_whole_budgets_schedule(tmp_
     final = PPO.load(str(out / CHECKPOINT), device="cpu")
     assert final.num_timesteps == 2048 and final.policy.optimizer.param_groups[0]["lr"] == 0.0
     assert train(run)["history"] == resumed["history"]  # the budget is spent: nothing more runs
+
+    # pinned: the same bytes on every pin, a model the experts stage loads, and how it was trained
+    first_pin = pin(out, tmp_path / "pinned")
+    model_bytes = (tmp_path / "pinned" / "model.zip").read_bytes()
+    assert pin(out, tmp_path / "pinned") == first_pin
+    assert (tmp_path / "pinned" / "model.zip").read_bytes() == model_bytes
+    assert PPO.load(str(tmp_path / "pinned" / "model.zip"), device="cpu").num_timesteps == 2048
+    assert first_pin["training"]["timesteps"] == 2048 and len(first_pin["training"]["history"]) == 2

@@ -10,6 +10,7 @@ call runs a step (they read the model's step count, not one call's progress).
 
 ``python -m icil.atari_expert --env BeamRiderNoFrameskip-v4 --out <folder>`` trains (or continues), on CUDA
 when torch sees a GPU (``--device``); ``--threads`` sets torch's CPU threads (1 by default).
+``--pin experts/beamrider`` writes the last checkpoint as the pinned demonstrator (:func:`pin`).
 """
 
 from __future__ import annotations
@@ -150,6 +151,45 @@ def train(run: AtariExpertRun) -> dict:
     return progress
 
 
+def pin(folder: Path, dest: Path) -> dict:
+    """The last checkpoint of the training ``folder`` as a pinned demonstrator in ``dest``: ``model.zip``
+    (:func:`icil.experts.save_model`: its bytes depend on the weights and settings only) and
+    ``training.json`` (how it was trained, from ``progress.json``). Returns the training record."""
+    import platform
+
+    import stable_baselines3
+    from stable_baselines3 import PPO
+
+    from icil.experts import MODEL_FILE, safe_custom_objects, save_model
+
+    checkpoint, progress_file = folder / CHECKPOINT, folder / PROGRESS
+    for path in (checkpoint, progress_file):
+        if not path.exists():
+            raise SystemExit(f"error: {path} not found (train with `python -m icil.atari_expert --out {folder}`)")
+    progress = json.loads(progress_file.read_text())
+    model = PPO.load(str(checkpoint), device="cpu", custom_objects=safe_custom_objects(checkpoint, PPO))
+    last = progress["history"][-1]
+    record = {"gym_id": progress["env_id"],
+              "trained_by": f"python -m icil.atari_expert (RL Zoo Atari PPO) on {platform.machine()}, torch "
+                            f"{torch.__version__}, stable-baselines3 {stable_baselines3.__version__}",
+              "trained_with": {"algo": "ppo", "hyperparams": progress["hyperparams"], "n_envs": progress["n_envs"],
+                               "frame_stack": progress["frame_stack"], "seed": progress["seed"],
+                               "schedule_timesteps": progress["total_timesteps"]},
+              "training": {"timesteps": int(model.num_timesteps), "wall_hours": round(last["wall_seconds"] / 3600, 2),
+                           "train_return_last100": last["train_return_last100"], "history": progress["history"]}}
+    if record["training"]["timesteps"] != last["timesteps"]:
+        raise SystemExit(f"error: {checkpoint} holds {model.num_timesteps} steps, {progress_file} "
+                         f"{last['timesteps']}: not the same run")
+    dest.mkdir(parents=True, exist_ok=True)
+    tmp = dest / f".{MODEL_FILE}.tmp"
+    save_model(model, tmp)
+    os.replace(tmp, dest / MODEL_FILE)
+    tmp_json = dest / ".training.json.tmp"
+    tmp_json.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp_json, dest / "training.json")
+    return record
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="BeamRiderNoFrameskip-v4")
@@ -161,7 +201,13 @@ def main() -> None:
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                         help="auto: cuda when torch sees a GPU, else cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch's intra-op threads on the CPU")
+    parser.add_argument("--pin", type=Path, default=None, metavar="DEST",
+                        help="train nothing: write --out's last checkpoint to DEST as a pinned demonstrator")
     args = parser.parse_args()
+    if args.pin is not None:
+        record = pin(args.out, args.pin)
+        print(f"pinned {args.out / CHECKPOINT} ({record['training']['timesteps']} steps) -> {args.pin}")
+        return
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: torch sees no GPU on this machine")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
