@@ -112,3 +112,11 @@ def test_a_bad_atari_experiment_names_the_key(tmp_path: Path, edit, profile: str
     path = write_params(tmp_path, edit)
     with pytest.raises(ConfigError, match=re.escape(f"'{key}'")):
         load_params(path, profile=profile)
+
+
+def test_the_checker_command_accepts_the_repositorys_params() -> None:
+    """`python -m icil.params` (the README's whole-file check) runs every check as a fresh process would."""
+    proc = subprocess.run([sys.executable, "-m", "icil.params", str(REPO / "params.yaml")], capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "valid" in proc.stdout

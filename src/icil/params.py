@@ -251,30 +251,6 @@ def _check_atari(p: Params) -> None:
                                   f"[-{MAX_ROTATION_DEGREES}, {MAX_ROTATION_DEGREES}] degrees")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m icil.params [params.yaml]``: validate the whole file (every section, ``runtime`` and
-    ``tracking`` included, and every Atari profile); exit 1 naming the first bad key."""
-    import argparse
-    import sys
-
-    parser = argparse.ArgumentParser(description="Validate the whole params file.")
-    parser.add_argument("path", nargs="?", default="params.yaml")
-    args = parser.parse_args(argv)
-    try:
-        params = load_params(args.path)
-        for profile in params.atari.profiles:
-            load_params(args.path, profile=profile)
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    print(f"{args.path}: valid")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 def training_keys(spec: SpuriousConfig) -> dict[str, Any]:
     """The keys of ``spec`` that the demonstrations, energy models or training read."""
     return {k: v for k, v in asdict(spec).items() if k not in TEST_ENVIRONMENT_KEYS}
@@ -300,3 +276,27 @@ def _check_test_switches(study: SetupStudyConfig, spurious: dict[str, SpuriousCo
             raise ConfigError(f"params.yaml key '{key}.test_switches[{i}]': {name!r} trains differently from "
                               f"{base!r} (spurious.{changed[0]}); only {list(TEST_ENVIRONMENT_KEYS)} may differ, "
                               f"else list it under '{key}.switches'")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m icil.params [params.yaml]``: validate the whole file (every section, ``runtime`` and
+    ``tracking`` included, and every Atari profile); exit 1 naming the first bad key."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(description="Validate the whole params file.")
+    parser.add_argument("path", nargs="?", default="params.yaml")
+    args = parser.parse_args(argv)
+    try:
+        params = load_params(args.path)
+        for profile in params.atari.profiles:
+            load_params(args.path, profile=profile)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{args.path}: valid")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
