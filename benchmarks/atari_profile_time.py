@@ -26,16 +26,14 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 REPO = Path(__file__).resolve().parents[1]
-LEFT_OUT = ("reports/", "results/", "metrics/")
-"""Committed results: the copy makes its own."""
+sys.path.insert(0, str(REPO / "tests"))  # tests/ is not a package
+from pipeline_utils import tracked_files  # noqa: E402
 
 
 def copy_repository(dest: Path, overrides: dict, overlay: Path | None) -> None:
     """The tracked (and not ignored) files of this checkout in a fresh git repository at ``dest``."""
-    listed = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO,
-                            capture_output=True, text=True, check=True).stdout.splitlines()
-    for rel in listed:
-        if rel.startswith(LEFT_OUT) or rel == "dvc.lock" or not (REPO / rel).is_file():
+    for rel in tracked_files():  # as the pipeline tests copy it: without committed results and dvc.lock
+        if not (REPO / rel).is_file():
             continue
         (dest / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(REPO / rel, dest / rel)
