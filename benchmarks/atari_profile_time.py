@@ -27,7 +27,7 @@ from omegaconf import OmegaConf
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))  # tests/ is not a package
-from pipeline_utils import tracked_files  # noqa: E402
+from pipeline_utils import tracked_files
 
 
 def copy_repository(dest: Path, overrides: dict, overlay: Path | None) -> None:
