@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 pytest.importorskip("ale_py")
 
@@ -37,5 +38,10 @@ def test_training_resumes_from_its_checkpoint_on_the_whole_budgets_schedule(tmp_
     model_bytes = (tmp_path / "pinned" / "model.zip").read_bytes()
     assert pin(out, tmp_path / "pinned") == first_pin
     assert (tmp_path / "pinned" / "model.zip").read_bytes() == model_bytes
-    assert PPO.load(str(tmp_path / "pinned" / "model.zip"), device="cpu").num_timesteps == 2048
+    pinned = PPO.load(str(tmp_path / "pinned" / "model.zip"), device="cpu")
+    assert pinned.num_timesteps == 2048
+    assert pinned.policy.optimizer.state_dict()["state"] == {}  # Adam's moments are not part of a demonstrator
+    trained = PPO.load(str(out / CHECKPOINT), device="cpu")
+    for name, weights in trained.policy.state_dict().items():
+        assert torch.equal(pinned.policy.state_dict()[name], weights), name
     assert first_pin["training"]["timesteps"] == 2048 and len(first_pin["training"]["history"]) == 2

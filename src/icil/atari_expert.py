@@ -180,6 +180,11 @@ def pin(folder: Path, dest: Path) -> dict:
     if record["training"]["timesteps"] != last["timesteps"]:
         raise SystemExit(f"error: {checkpoint} holds {model.num_timesteps} steps, {progress_file} "
                          f"{last['timesteps']}: not the same run")
+    # A demonstrator acts and is never trained further here: a fresh optimizer drops Adam's moments
+    # (two thirds of the checkpoint), so the committed file holds the weights and settings only.
+    policy = model.policy
+    policy.optimizer = policy.optimizer_class(policy.parameters(), lr=policy.optimizer.param_groups[0]["lr"],
+                                              **policy.optimizer_kwargs)
     dest.mkdir(parents=True, exist_ok=True)
     tmp = dest / f".{MODEL_FILE}.tmp"
     save_model(model, tmp)
