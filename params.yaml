@@ -123,10 +123,21 @@ ebm:                        # stage `ebm`: energy model of the expert observatio
   released_langevin_ascent: false   # released code: Langevin goes up the energy
   divergence_factor: 1.0e+6 # diverging: energies' magnitude over this times the first iteration's; 0 = off
 
-ebm_mimic:                  # the same for MIMIC-III (appendix B): K = 50, N = 128, lr 5e-4
-  langevin_steps: 50
-  batch_size: 128
+ebm_mimic:                  # the same for MIMIC-III (appendix B) but K = 50, N = 128, lr 5e-4
+  network: {hidden: [64, 64], activation: relu}
+  iterations: 1000
+  batch_size: 128           # N
   learning_rate: 0.0005
+  langevin_steps: 50        # K
+  step_size: 0.01
+  noise_std: 0.01
+  buffer_size: 10000
+  reinit_prob: 0.05
+  reg_weight: 1.0
+  grad_clip: 0.1
+  scaling: standardise
+  released_langevin_ascent: false
+  divergence_factor: 1.0e+6
 
 methods:
   bc: {}
@@ -301,3 +312,4 @@ mimic_train:                # the policy's settings for MIMIC (appendix E.2: as 
   network: {hidden: [64, 64], activation: elu}
   log_every: 100
   on_nonfinite: error
+  divergence_factor: 1.0e+6

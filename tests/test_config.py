@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import pytest
 import yaml
 from conftest import REPO
 
-from icil.config import ConfigError
-from icil.params import load_params
+from icil.config import ConfigError, EnvConfig
+from icil.params import SECTIONS, VARIANT_KEY, load_params, method_schema
 
 
 def write_params(tmp_path: Path, edit) -> Path:
@@ -27,6 +29,36 @@ def test_repository_params_are_valid() -> None:
     params = load_params(REPO / "params.yaml")
     assert params.train.iterations == 10_000 and params.train.batch_size == 64
     assert set(params.grid.methods) <= set(params.methods)
+
+
+def _unspelled(schema, raw, prefix: str) -> list[str]:
+    """The keys of dataclass ``schema`` that ``raw`` (a params section) leaves to the schema's default,
+    nested sections included; a field whose default is empty (None, {}, []) is an optional override."""
+    hints = typing.get_type_hints(schema)
+    missing = []
+    for f in dataclasses.fields(schema):
+        key = f"{prefix}.{f.name}"
+        if isinstance(raw, dict) and f.name in raw:
+            if dataclasses.is_dataclass(hints[f.name]):
+                missing += _unspelled(hints[f.name], raw[f.name], key)
+            continue
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if default not in (None, {}, []):
+            missing.append(key)
+    return missing
+
+
+def test_params_file_spells_every_setting() -> None:
+    """Every setting a stage reads is written in params.yaml, none left to the schema's defaults: DVC
+    hashes the file's values, so a default changed in src/icil/config.py would change results unseen."""
+    data = yaml.safe_load((REPO / "params.yaml").read_text())
+    missing = [key for name, schema in SECTIONS.items() for key in _unspelled(schema, data.get(name), name)]
+    for name, raw in data["methods"].items():
+        section = dict(raw or {})
+        missing += _unspelled(method_schema(section.pop(VARIANT_KEY, name), name), section, f"methods.{name}")
+    for name, raw in data["envs"].items():
+        missing += _unspelled(EnvConfig, raw, f"envs.{name}")
+    assert missing == []
 
 
 @pytest.mark.parametrize("edit, key", [
