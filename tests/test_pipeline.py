@@ -118,6 +118,8 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
     grid = {f"train@{e}-{m}" for e in ("acrobot", "cartpole") for m in ("bc", "bc_irm", "icil")}
     assert grid <= {r.data.tags["dvc.stage"] for r in parents}
+    assert any(r.data.tags["dvc.stage"].startswith("setup_train@") for r in parents)  # one script, several stages
+    assert all(r.data.tags["mlflow.runName"] == r.data.tags["dvc.stage"] for r in parents)
     assert len([r for r in children if r.data.tags["dvc.stage"] in grid]) == 6 * 4
     child = next(r for r in children if r.data.tags["dvc.stage"] in grid)
     assert {"env", "method", "n_traj", "seed", "git.commit"} <= set(child.data.tags)

@@ -232,8 +232,10 @@ EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mapping[str, str],
               prefix: str = "icil", links: Mapping[str, Link] | None = None) -> Iterator[Tracker]:
     """A parent run for one stage instance (or a :class:`NullTracker` when disabled), open while the
-    stage works; ``links`` name the runs it builds on (tags ``lineage.<name>.run_id``). Tracking never
-    fails the stage: a store that cannot be reached, read or written turns it off with one warning."""
+    stage works, named after its DVC stage (``run_name`` when the script runs outside DVC: one script
+    serves several stages, e.g. ``train@cartpole-bc`` and ``setup_train@native-cartpole-paper-bc``);
+    ``links`` name the runs it builds on (tags ``lineage.<name>.run_id``). Tracking never fails the
+    stage: a store that cannot be reached, read or written turns it off with one warning."""
     if not enabled:
         yield NullTracker()
         return
@@ -267,7 +269,8 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
             **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
     mark_dead_runs_killed(client, prefix)
     base.update({"run.host": socket.gethostname(), "run.pid": str(os.getpid())})  # children carry them too
-    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": run_name})
+    name = os.environ.get("DVC_STAGE") or run_name
+    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": name})
     return client, run.info.run_id, experiment_id, base
 
 
