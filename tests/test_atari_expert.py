@@ -42,6 +42,7 @@ def test_training_resumes_from_its_checkpoint_on_the_whole_budgets_schedule(tmp_
     assert pinned.num_timesteps == 2048
     assert pinned.policy.optimizer.state_dict()["state"] == {}  # Adam's moments are not part of a demonstrator
     trained = PPO.load(str(out / CHECKPOINT), device="cpu")
+    pinned_weights = pinned.policy.state_dict()
     for name, weights in trained.policy.state_dict().items():
-        assert torch.equal(pinned.policy.state_dict()[name], weights), name
+        assert torch.equal(pinned_weights[name], weights), name
     assert first_pin["training"]["timesteps"] == 2048 and len(first_pin["training"]["history"]) == 2

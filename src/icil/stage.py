@@ -15,6 +15,7 @@ from icil.atomic import atomic_dir, atomic_write_text  # noqa: F401  (the stage 
 from icil.cluster import ClusterError, connect
 from icil.config import ConfigError
 from icil.params import Params, load_params
+from icil.tracking import stage_name  # noqa: F401  (the stage scripts import it from here)
 from icil.nn import accel
 from icil.nn.device import provenance, resolve_device
 
@@ -120,11 +121,6 @@ def provenance_columns(params: Params) -> dict[str, str]:
     ``run_device`` and ``run_operators`` (results agree across them to float rounding, not bit for bit)."""
     info = provenance(params.runtime.device)
     return {f"run_{k}": info[k] for k in ("cpu_capability", "device", "operators")}
-
-
-def stage_name(default: str) -> str:
-    """DVC's name of the running stage (``DVC_STAGE``), else ``default`` (a stage script run by hand)."""
-    return os.environ.get("DVC_STAGE") or default
 
 
 def grid_members(params: Params, env: str) -> tuple[list["Member"], int]:

@@ -228,6 +228,11 @@ EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 """Opens the experiments in MLflow's classic machine-learning view (runs, metrics, charts)."""
 
 
+def stage_name(default: str) -> str:
+    """DVC's name of the running stage (``DVC_STAGE``), else ``default`` (a stage script run by hand)."""
+    return os.environ.get("DVC_STAGE") or default
+
+
 @contextmanager
 def stage_run(enabled: bool, root: Path, family: str, run_name: str, tags: Mapping[str, str],
               prefix: str = "icil", links: Mapping[str, Link] | None = None) -> Iterator[Tracker]:
@@ -269,8 +274,7 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
             **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
     mark_dead_runs_killed(client, prefix)
     base.update({"run.host": socket.gethostname(), "run.pid": str(os.getpid())})  # children carry them too
-    name = os.environ.get("DVC_STAGE") or run_name
-    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": name})
+    run = client.create_run(experiment_id, tags={**base, "mlflow.runName": stage_name(run_name)})
     return client, run.info.run_id, experiment_id, base
 
 
