@@ -131,8 +131,8 @@ def test_mlflow_store_has_parent_and_child_runs(repo: tuple[Path, str]) -> None:
 def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: Path) -> None:
     """A clone holds dvc.lock and the small results but none of the large outputs: `dvc repro --dry
     --allow-missing` reports the committed results as up to date (plain `--dry` cannot hash the absent
-    upstream outputs, treeverse/dvc#9818), `dvc status` names the stages a changed key would re-run, and a changed
-    report key rebuilds the reports from `results/` alone, training nothing."""
+    upstream outputs, treeverse/dvc#9818), `dvc status` and `python -m icil.repro_plan` name the stages a changed
+    key would re-run, and a changed report key rebuilds the reports from `results/` alone, training nothing."""
     root, _ = repo
     run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "dvc.lock", "metrics", "reports", "results"], root)
     run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "results"], root)
@@ -144,6 +144,9 @@ def test_a_fresh_clone_can_ask_what_would_run(repo: tuple[Path, str], tmp_path: 
     assert "modified:           report" in dvc("status", "report", cwd=clone)
     assert "modified:           report" in dvc("status", "cross_machine", cwd=clone)
     assert "params.yaml" not in dvc("status", "train@cartpole-bc", cwd=clone)  # only its outputs are absent
+    plan = run([sys.executable, "-m", "icil.repro_plan", *CONTROL], clone).splitlines()
+    assert plan[0] == "`dvc repro --allow-missing` would run 2 stage(s):"
+    assert {line.split(":")[0].strip() for line in plan[1:3]} == set(CONTROL)
     rebuilt = dvc("repro", "--allow-missing", "report", "cross_machine", cwd=clone)
     assert ran_stages(rebuilt) == {"report", "cross_machine"}
     assert (clone / "reports/claims.md").read_text() != ""
