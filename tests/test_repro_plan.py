@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from pipeline_utils import dvc, run
 
-from icil.repro_plan import change_reason, make_plan, parse_dag
+from icil.repro_plan import change_reason, make_plan, parse_dag, stale_inputs
 
 DVC_YAML = """\
 stages:
@@ -74,6 +74,18 @@ def test_a_changed_key_runs_its_stage_and_everything_downstream(clone: Path) -> 
         params.write_text("scale: 1\n")
 
 
+def test_an_input_rewritten_upstream_counts_though_absent(clone: Path, tmp_path: Path) -> None:
+    """`first` re-ran and its new lock entry was committed, `second` did not: DVC's `--allow-missing` re-runs
+    `second` although its input is absent, and so does the plan."""
+    other = tmp_path / "other"
+    run(["git", "clone", "-q", str(clone.parent / "origin"), str(other)], tmp_path)
+    (other / "params.yaml").write_text("scale: 3\n")
+    dvc("repro", "first", cwd=other)
+    (other / "a.txt").unlink()
+    lines = plan_of(other).splitlines()
+    assert lines[:2] == ["`dvc repro --allow-missing` would run 1 stage(s):", "  second: a.txt modified upstream"]
+
+
 def test_an_unknown_target_is_named() -> None:
     with pytest.raises(SystemExit, match="not a stage of dvc.yaml: nope"):
         make_plan({}, {"first": set()}, ["nope"])
@@ -84,6 +96,14 @@ def test_absent_data_alone_is_not_a_change() -> None:
     assert change_reason(["changed command"]) == "changed command"
     assert change_reason([{"changed deps": {f"f{i}": "modified" for i in range(5)}}]) == (
         "f0 modified; f1 modified; f2 modified; and 2 more")
+
+
+def test_stale_inputs_compare_what_a_stage_read_with_what_its_producer_wrote() -> None:
+    lock = {"stages": {"first": {"outs": [{"path": "a.txt", "md5": "new"}]},
+                       "second": {"deps": [{"path": "a.txt", "md5": "old"}, {"path": "code.py", "md5": "x"}]},
+                       "third": {"deps": [{"path": "a.txt", "md5": "new"}]}}}
+    assert stale_inputs(lock) == {"second": {"a.txt"}}
+    assert change_reason([{"changed deps": {"a.txt": "deleted"}}], {"a.txt"}) == "a.txt modified upstream"
 
 
 def test_the_dag_is_read_from_dvc_dag_dot() -> None:

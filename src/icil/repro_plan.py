@@ -4,10 +4,11 @@
 cache, which hashes every input, and an input that is another stage's absent output raises `No such
 file or directory` (open upstream: treeverse/dvc#9818). This module asks DVC only through two
 documented commands, `dvc status --json` (what changed in each stage) and `dvc dag --dot` (which
-stage feeds which), and lists the stages that `dvc repro --allow-missing` would run, in order, each
-with its reason: a stage runs when its command, parameters, code or inputs changed, or when a stage
-upstream of it runs; absent outputs or absent upstream outputs alone are not a change (they are
-what a fresh clone lacks). Plain `dvc repro` on a fresh clone runs those stages as well.
+stage feeds which), and reads `dvc.lock` (the hashes each stage last read and wrote). It lists the
+stages that `dvc repro --allow-missing` would run, in order, each with its reason: a stage runs when
+its command, parameters, code or inputs changed (an absent input counts when the lock records another
+hash for it than this stage last read), or when a stage upstream of it runs; absent data alone is not
+a change (it is what a fresh clone lacks). Plain `dvc repro` on a fresh clone runs those stages too.
 
     python -m icil.repro_plan                       # the whole pipeline
     python -m icil.repro_plan report cross_machine  # these stages and what they depend on
@@ -24,6 +25,8 @@ import sys
 from dataclasses import dataclass
 from graphlib import TopologicalSorter
 from pathlib import Path
+
+from omegaconf import OmegaConf
 
 ABSENT = {"deleted", "not in cache"}
 """Statuses of a dependency or output that only say its data is not in the workspace or cache."""
@@ -70,27 +73,41 @@ def parse_dag(dot: str) -> dict[str, set[str]]:
     return upstream
 
 
-def change_reason(entries: list) -> str | None:
-    """One stage's `dvc status --json` entries -> why it would run, or None when only data is absent."""
+def stale_inputs(lock: dict) -> dict[str, set[str]]:
+    """dvc.lock's contents -> stage -> the inputs it last read with another hash than the lock now records
+    for the stage that writes them (an upstream stage re-ran, this one did not yet)."""
+    written = {out["path"]: out.get("md5") for entry in lock.get("stages", {}).values()
+               for out in entry.get("outs", [])}
+    return {stage: stale for stage, entry in lock.get("stages", {}).items()
+            if (stale := {dep["path"] for dep in entry.get("deps", [])
+                          if dep["path"] in written and dep.get("md5") != written[dep["path"]]})}
+
+
+def change_reason(entries: list, stale: set[str] = frozenset()) -> str | None:
+    """One stage's `dvc status --json` entries -> why it would run, or None when only data is absent.
+    An absent input in ``stale`` is a change (DVC's `--allow-missing` rule)."""
     reasons = []
     for entry in entries:
         if isinstance(entry, str):  # "changed command", "always changed"
             reasons.append(entry)
             continue
-        for kind, items in entry.items():  # "changed deps" | "changed outs" -> path -> status
+        for items in entry.values():  # "changed deps" | "changed outs" -> path -> status
             for path, status in items.items():
                 if isinstance(status, dict):  # a params file: key -> status
                     reasons += [f"{path}: {key} {what}" for key, what in status.items()]
                 elif status not in ABSENT:
                     reasons.append(f"{path} {status}")
+                elif path in stale:
+                    reasons.append(f"{path} modified upstream")
     if len(reasons) > SHOWN:
         reasons = [*reasons[:SHOWN], f"and {len(reasons) - SHOWN} more"]
     return "; ".join(reasons) or None
 
 
-def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: list[str]) -> Plan:
+def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: list[str],
+              stale: dict[str, set[str]] | None = None) -> Plan:
     """The stages to run (changed ones and everything downstream of them), within ``targets`` and their
-    ancestors when targets are given."""
+    ancestors when targets are given; ``stale`` as from `stale_inputs`."""
     unknown = [t for t in targets if t not in upstream]
     if unknown:
         raise SystemExit(f"not a stage of dvc.yaml: {', '.join(unknown)} (`dvc stage list` names them)")
@@ -102,11 +119,11 @@ def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: l
             if stage not in scope:
                 scope.add(stage)
                 todo += upstream[stage]
-    order = [s for s in TopologicalSorter({s: upstream[s] & scope for s in scope}).static_order()]
+    order = list(TopologicalSorter({s: upstream[s] & scope for s in scope}).static_order())
     reasons: dict[str, str] = {}
     absent_only = []
     for stage in order:
-        own = change_reason(status.get(stage, []))
+        own = change_reason(status.get(stage, []), (stale or {}).get(stage, set()))
         runs_above = sorted(u for u in upstream[stage] if u in reasons)
         if own:
             reasons[stage] = own
@@ -117,7 +134,7 @@ def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: l
     return Plan([s for s in order if s in reasons], reasons, absent_only)
 
 
-def plan_markdown(plan: Plan) -> str:
+def plan_text(plan: Plan) -> str:
     lines = [f"`dvc repro --allow-missing` would run {len(plan.order)} stage(s):"]
     lines += [f"  {stage}: {plan.reasons[stage]}" for stage in plan.order]
     if plan.absent_only:
@@ -134,7 +151,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     upstream = parse_dag(_dvc("dag", "--dot", cwd=args.repo))
     status = json.loads(_dvc("status", "--json", cwd=args.repo) or "{}")
-    print(plan_markdown(make_plan(status, upstream, args.targets)))
+    lock_file = args.repo / "dvc.lock"
+    lock = OmegaConf.to_container(OmegaConf.load(lock_file), resolve=False) if lock_file.exists() else {}
+    print(plan_text(make_plan(status, upstream, args.targets, stale_inputs(lock))))
 
 
 if __name__ == "__main__":
