@@ -24,15 +24,18 @@ def main() -> None:
     cells = setup_study.compare_machines(tables[machines[0]], tables[machines[1]], boot)
     verdicts = {m: setup_study.study_verdicts(t, setups, cfg.near_expert, boot) for m, t in tables.items()}
     out = Path(args.out)
-    atomic_write_text(out / "cross_machine.md", setup_study.cross_machine_markdown(cells, verdicts, machines, boot))
+    ran = {m: setup_study.where_it_ran(t) for m, t in tables.items()}
+    atomic_write_text(out / "cross_machine.md",
+                      setup_study.cross_machine_markdown(cells, verdicts, machines, boot, ran))
     same = setup_study.same_verdicts(verdicts[machines[0]], verdicts[machines[1]])
-    summary = {"machines": list(machines), "cells": len(cells), "cells_overlapping": int(cells["overlap"].sum()),
+    summary = {"machines": list(machines), "ran_on": ran, "cells": len(cells),
+               "cells_overlapping": int(cells["overlap"].sum()),
                "max_abs_difference": float(cells["difference"].abs().max()),
                "verdicts": len(verdicts[machines[0]]), "verdicts_same": same}
     write_json(out / "cross_machine.json", summary)
     with stage_run(params.tracking.enabled, repo_root(), "cross_machine", "cross_machine", {},
                    params.tracking.experiment_prefix) as tracker:
-        tracker.log_metrics({k: v for k, v in summary.items() if k != "machines"})
+        tracker.log_metrics({k: v for k, v in summary.items() if k not in ("machines", "ran_on")})
         tracker.log_artifact(out / "cross_machine.md")
     print(f"cross_machine {machines[0]} vs {machines[1]}: {summary['cells_overlapping']} of {len(cells)} cells "
           f"overlap, {same} of {summary['verdicts']} verdicts the same")

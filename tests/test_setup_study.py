@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from conftest import REPO
 
-from icil import claims
+from icil import claims, setup_study
 from icil.stats import Boot
 from icil.config import ConfigError
 from icil.machine import environment, parse_machine, target_capability
@@ -126,3 +126,13 @@ def test_claim_three_and_four() -> None:
     assert verdict.verdict == "holds" and "from 3 to 12 noise variables" in verdict.evidence
     flipped = noise.replace({"method": {"icil": "bc", "bc": "icil"}})
     assert claims.icil_degrades_least(flipped, "cartpole", "paper", BOOT).verdict == "fails"
+
+
+def test_the_cross_machine_report_says_where_each_machines_rows_ran() -> None:
+    """A study that ran its cells on two kinds of CPU shows both, with their share of the cells."""
+    rows = pd.DataFrame({"env": ["cartpole"] * 4, "setup": ["paper", "paper", "released", "released"],
+                         "method": ["bc"] * 4, "run_cpu_capability": ["AVX2", "AVX2", "AVX512", "AVX512"],
+                         "run_operators": ["torch"] * 4, "run_device": ["cpu"] * 4})
+    assert setup_study.where_it_ran(rows) == ("AVX2, operators torch, cpu (1 of 2 slices); "
+                                              "AVX512, operators torch, cpu (1 of 2 slices)")
+    assert setup_study.where_it_ran(rows.drop(columns="run_device")) == "not recorded"

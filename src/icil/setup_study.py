@@ -131,9 +131,26 @@ def compare_machines(a: pd.DataFrame, b: pd.DataFrame, boot: Boot) -> pd.DataFra
                        difference=both["mean_b"] - both["mean_a"])
 
 
+PROVENANCE = ["run_cpu_capability", "run_operators", "run_device"]
+"""The evaluation rows' record of where they ran (`icil.stage.provenance_columns`)."""
+
+
+def where_it_ran(df: pd.DataFrame) -> str:
+    """One machine's evaluation rows -> each (CPU capability, operators, device) they record, with its
+    share of the slices (env, set-up, method): e.g. ``AVX512, operators ours, cpu (48 of 48 slices)``."""
+    if not set(PROVENANCE) <= set(df.columns):
+        return "not recorded"
+    per_cell = df.drop_duplicates(["env", "setup", "method", *PROVENANCE])
+    total = len(df.drop_duplicates(["env", "setup", "method"]))
+    counts = per_cell.groupby(PROVENANCE).size().sort_values(ascending=False)
+    return "; ".join(f"{cap}, operators {ops}, {device} ({n} of {total} slices)"
+                     for (cap, ops, device), n in counts.items())
+
+
 def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[claims.Verdict]],
-                           machines: tuple[str, str], boot: Boot) -> str:
-    """The cross-machine reproduction: interval overlap per cell and each claim's verdict on both."""
+                           machines: tuple[str, str], boot: Boot, ran: dict[str, str]) -> str:
+    """The cross-machine reproduction: where each machine's rows ran (``ran``: machine -> `where_it_ran`),
+    interval overlap per cell and each claim's verdict on both."""
     a, b = machines
     n, overlap = len(cells_table), int(cells_table["overlap"].sum())
     lines = [f"# Cross-machine reproduction: `{a}` against `{b}`", "",
@@ -141,6 +158,8 @@ def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[c
              "icil.machine`: CPU capability and operator choice). Each cell is one (task, set-up, method, "
              f"environment, N_traj) over its repetitions; intervals are {boot.confidence:.0%} percentile bootstrap "
              f"intervals of the mean scaled return ({boot.n_boot} resamples).", "",
+             "Where the rows ran, as each evaluation recorded it (torch's CPU capability, our operators or "
+             "torch's, device; a slice is one task, set-up and method):", "", *[f"- `{m}`: {ran[m]}" for m in machines], "",
              f"**{overlap} of {n} cells' intervals overlap**; largest difference of means "
              f"{cells_table['difference'].abs().max():.3g}.", ""]
     apart = cells_table[~cells_table["overlap"]]
