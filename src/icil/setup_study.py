@@ -159,7 +159,8 @@ def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[c
              f"environment, N_traj) over its repetitions; intervals are {boot.confidence:.0%} percentile bootstrap "
              f"intervals of the mean scaled return ({boot.n_boot} resamples).", "",
              "Where the rows ran, as each evaluation recorded it (torch's CPU capability, our operators or "
-             "torch's, device; a slice is one task, set-up and method):", "", *[f"- `{m}`: {ran[m]}" for m in machines], "",
+             "torch's, device; a slice is one task, set-up and method):", "",
+             *[f"- `{m}`: {ran[m]}" for m in machines], "",
              f"**{overlap} of {n} cells' intervals overlap**; largest difference of means "
              f"{cells_table['difference'].abs().max():.3g}.", ""]
     apart = cells_table[~cells_table["overlap"]]
