@@ -88,7 +88,7 @@ def test_an_input_rewritten_upstream_counts_though_absent(clone: Path, tmp_path:
 
 def test_an_unknown_target_is_named() -> None:
     with pytest.raises(SystemExit, match="not a stage of dvc.yaml: nope"):
-        make_plan({}, {"first": set()}, ["nope"])
+        make_plan({}, {"first": set()}, ["nope"], {})
 
 
 def test_absent_data_alone_is_not_a_change() -> None:

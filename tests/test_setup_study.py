@@ -129,7 +129,7 @@ def test_claim_three_and_four() -> None:
 
 
 def test_the_cross_machine_report_says_where_each_machines_rows_ran() -> None:
-    """A study that ran its cells on two kinds of CPU shows both, with their share of the cells."""
+    """A study that ran its cells on two kinds of CPU shows both, with their share of the slices."""
     rows = pd.DataFrame({"env": ["cartpole"] * 4, "setup": ["paper", "paper", "released", "released"],
                          "method": ["bc"] * 4, "run_cpu_capability": ["AVX2", "AVX2", "AVX512", "AVX512"],
                          "run_operators": ["torch"] * 4, "run_device": ["cpu"] * 4})

@@ -40,8 +40,7 @@ NODE = re.compile(r'^\s*"(?P<name>[^"]+)"\s*;?\s*$')
 
 @dataclass(frozen=True)
 class Plan:
-    order: list[str]  # the stages `dvc repro --allow-missing` would run, upstream first
-    reasons: dict[str, str]  # stage -> why it runs
+    reasons: dict[str, str]  # stage -> why it runs, for the stages `dvc repro --allow-missing` runs, upstream first
     absent_only: list[str]  # stages with absent outputs or inputs and nothing else changed
 
 
@@ -105,7 +104,7 @@ def change_reason(entries: list, stale: set[str] = frozenset()) -> str | None:
 
 
 def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: list[str],
-              stale: dict[str, set[str]] | None = None) -> Plan:
+              stale: dict[str, set[str]]) -> Plan:
     """The stages to run (changed ones and everything downstream of them), within ``targets`` and their
     ancestors when targets are given; ``stale`` as from `stale_inputs`."""
     unknown = [t for t in targets if t not in upstream]
@@ -123,7 +122,7 @@ def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: l
     reasons: dict[str, str] = {}
     absent_only = []
     for stage in order:
-        own = change_reason(status.get(stage, []), (stale or {}).get(stage, set()))
+        own = change_reason(status.get(stage, []), stale.get(stage, set()))
         runs_above = sorted(u for u in upstream[stage] if u in reasons)
         if own:
             reasons[stage] = own
@@ -131,12 +130,12 @@ def make_plan(status: dict[str, list], upstream: dict[str, set[str]], targets: l
             reasons[stage] = "upstream runs: " + ", ".join(runs_above)
         elif stage in status:
             absent_only.append(stage)
-    return Plan([s for s in order if s in reasons], reasons, absent_only)
+    return Plan(reasons, absent_only)
 
 
 def plan_text(plan: Plan) -> str:
-    lines = [f"`dvc repro --allow-missing` would run {len(plan.order)} stage(s):"]
-    lines += [f"  {stage}: {plan.reasons[stage]}" for stage in plan.order]
+    lines = [f"`dvc repro --allow-missing` would run {len(plan.reasons)} stage(s):"]
+    lines += [f"  {stage}: {reason}" for stage, reason in plan.reasons.items()]
     if plan.absent_only:
         lines.append(f"{len(plan.absent_only)} more stage(s) only lack their data here (a fresh clone has no DVC "
                      "cache); plain `dvc repro` would run them too.")

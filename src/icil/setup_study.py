@@ -14,6 +14,7 @@ import pandas as pd
 
 from icil import claims, figures
 from icil.config import SetupStudyConfig
+from icil.stage import PROVENANCE_KEYS
 from icil.stats import Boot, format_ci
 
 VALUE = "scaled_return"
@@ -131,20 +132,17 @@ def compare_machines(a: pd.DataFrame, b: pd.DataFrame, boot: Boot) -> pd.DataFra
                        difference=both["mean_b"] - both["mean_a"])
 
 
-PROVENANCE = ["run_cpu_capability", "run_operators", "run_device"]
-"""The evaluation rows' record of where they ran (`icil.stage.provenance_columns`)."""
-
-
 def where_it_ran(df: pd.DataFrame) -> str:
     """One machine's evaluation rows -> each (CPU capability, operators, device) they record, with its
     share of the slices (env, set-up, method): e.g. ``AVX512, operators ours, cpu (48 of 48 slices)``."""
-    if not set(PROVENANCE) <= set(df.columns):
+    columns = [f"run_{key}" for key in PROVENANCE_KEYS]
+    if not set(columns) <= set(df.columns):
         return "not recorded"
-    per_cell = df.drop_duplicates(["env", "setup", "method", *PROVENANCE])
-    total = len(df.drop_duplicates(["env", "setup", "method"]))
-    counts = per_cell.groupby(PROVENANCE).size().sort_values(ascending=False)
-    return "; ".join(f"{cap}, operators {ops}, {device} ({n} of {total} slices)"
-                     for (cap, ops, device), n in counts.items())
+    slices = ["env", "setup", "method"]
+    counts = df.drop_duplicates([*slices, *columns]).groupby(columns).size().sort_values(ascending=False, kind="stable")
+    total = len(df.drop_duplicates(slices))
+    return "; ".join(f"{capability}, operators {operators}, {device} ({n} of {total} slices)"
+                     for (capability, device, operators), n in counts.items())  # PROVENANCE_KEYS' order
 
 
 def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[claims.Verdict]],

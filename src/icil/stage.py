@@ -116,11 +116,15 @@ def exit_on_termination() -> None:
         signal.signal(sig, stop)
 
 
+PROVENANCE_KEYS = ("cpu_capability", "device", "operators")
+"""Where a number came from, as result tables record it (columns ``run_<key>``) and MLflow tags it."""
+
+
 def provenance_columns(params: Params) -> dict[str, str]:
     """The columns a result table carries to say where its numbers came from: ``run_cpu_capability``,
     ``run_device`` and ``run_operators`` (results agree across them to float rounding, not bit for bit)."""
     info = provenance(params.runtime.device)
-    return {f"run_{k}": info[k] for k in ("cpu_capability", "device", "operators")}
+    return {f"run_{k}": info[k] for k in PROVENANCE_KEYS}
 
 
 def grid_members(params: Params, env: str) -> tuple[list["Member"], int]:
