@@ -676,6 +676,7 @@ stages:
       - results/table3
     params:
       - report
+      - envs
       - grid.envs
       - grid.methods
       - studies
@@ -758,7 +759,7 @@ stages:
       env: ${atari.tasks}
     cmd: >-
       python stages/experts.py --env ${item.env} --profile ${atari.profile} --out data/experts/${item.env}
-      --table3 results/atari/${item.env}/table3.json
+      --table3 results/table3/${item.env}.json
     deps:
       - stages/experts.py
       - src/icil/experts.py
@@ -775,7 +776,7 @@ stages:
     outs:
       - data/experts/${item.env}:
           persist: true
-      - results/atari/${item.env}/table3.json:
+      - results/table3/${item.env}.json:
           cache: false
           persist: true
 
@@ -882,7 +883,7 @@ stages:
     cmd: >-
       python stages/evaluate.py --env ${item.env} --method ${item.method} --profile ${atari.profile}
       --model runs/train/${item.env}/${item.method} --experts data/experts/${item.env}
-      --table3 results/atari/${item.env}/table3.json --out results/atari/${item.env}/eval/${item.method}.csv
+      --table3 results/table3/${item.env}.json --out results/atari/${item.env}/eval/${item.method}.csv
     deps:
       - stages/evaluate.py
       - src/icil/evaluation.py
@@ -895,7 +896,7 @@ stages:
       - src/icil/seeding.py
       - runs/train/${item.env}/${item.method}
       - data/experts/${item.env}
-      - results/atari/${item.env}/table3.json
+      - results/table3/${item.env}.json
     params:
       - envs.${item.env}
       - evaluate
@@ -914,13 +915,14 @@ stages:
       env: ${atari.tasks}
     cmd: >-
       python stages/atari_report.py --env ${item.env} --profile ${atari.profile} --results results/atari/${item.env}
-      --out reports
+      --table3 results/table3/${item.env}.json --out reports
     deps:
       - stages/atari_report.py
       - src/icil/results.py
       - src/icil/figures.py
       - src/icil/stats.py
       - results/atari/${item.env}
+      - results/table3/${item.env}.json
     params:
       - report
       - atari

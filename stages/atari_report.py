@@ -1,5 +1,5 @@
 """Stage `atari_report`: an Atari task's table (in the shape of the paper's) and figure, labelled with
-the profile its stages ran under, from its small results under ``results/atari/<task>/`` only."""
+the profile its stages ran under, from its small results under ``results/atari/<task>/`` and its Table 3 file only."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from icil.tracking import stage_run
 
 
 def main() -> None:
-    args = parse_args("The table and figure of an Atari task.", "env", "results", "out")
+    args = parse_args("The table and figure of an Atari task.", "env", "results", "table3", "out")
     params = setup(args.params, args.set, profile=args.profile)
     profile, atari = args.profile, params.env(args.env).atari
     results, out = Path(args.results), Path(args.out)
@@ -25,14 +25,15 @@ def main() -> None:
     figure = out / f"figure_{args.env}.png"
     figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, boot)
     frame = (atari.frame_stack, atari.screen_size, atari.screen_size)
-    t3 = read_json(results / "table3.json", "Table 3 measurements")
+    t3 = read_json(Path(args.table3), "Table 3 measurements")
     n_members = len(params.grid.n_traj) * params.grid.repetitions
     text = (f"# {label} (profile `{profile}`)\n\n"
             f"Every method on {label}, profile `{profile}` (`atari.profiles.{profile}`: {n_members} members per "
-            f"method, {params.train.iterations} iterations, {params.evaluate.test_episodes} test games per member). "
+            f"method, {params.train.iterations} iterations, {params.evaluate.test_episodes} test games per member, "
+            f"games cut at {atari.max_episode_steps} steps, Table 3's too). "
             f"Training environments' frames turned by {atari.train_angles} degrees, the test environment's by "
             f"{atari.test_angle}; the expert plays the unturned frames.\n\n"
-            "## Table 3 row\n\n" + figures.table3_markdown([figures.table3_markdown_row(t3, "x".join(map(str, frame)),
+            "## Table 3 row\n\n" + figures.table3_markdown([figures.table3_markdown_row(t3, "×".join(map(str, frame)),
                                                                 task_info(t3["gym_id"]).n_actions)]) + "\n"
             "## Scaled return in the test environment\n\n" + figures.summary_markdown(df, boot) + "\n"
             f"![{label}]({figure.name})\n")

@@ -11,6 +11,7 @@ import pandas as pd
 from icil import claims, figures, plot_data, setup_study
 from icil.stats import Boot
 from icil.envs.registry import task_info
+from icil.params import Params
 from icil.results import read_csvs
 from icil.stage import (
     atomic_write_text,
@@ -29,12 +30,20 @@ PLOT_DATA = ("figure3.csv", "figure5.csv", "figure6.csv", "figure7.csv")
 """reports/plots/: the figures' data, DVC plots (dvc.yaml `plots:`)."""
 
 
-def table3_rows(folder: Path, envs: list[str]) -> list[dict]:
+def table3_rows(folder: Path, envs: list[str], params: Params) -> list[dict]:
+    """Table 3's rows: the control tasks ``envs``, then every other task measured in ``folder`` (an image
+    task's ``atari_experts`` stage writes there too, and its committed row stays when the task is off)."""
+    others = sorted(path.stem for path in folder.glob("*.json") if path.stem not in envs)
+    for env in others:
+        if env not in params.envs:
+            raise SystemExit(f"error: {folder / env}.json: Table 3 of a task that params.yaml's `envs` does not have")
     rows = []
-    for env in envs:
+    for env in [*envs, *others]:
         t3 = read_json(folder / f"{env}.json", "Table 3 measurements")
-        info = task_info(t3["gym_id"])
-        rows.append(figures.table3_markdown_row(t3, info.state_dim, info.n_actions))
+        info, atari = task_info(t3["gym_id"]), params.env(env).atari
+        obs = info.state_dim if atari is None else "×".join(map(str, (atari.frame_stack, atari.screen_size,
+                                                                      atari.screen_size)))
+        rows.append(figures.table3_markdown_row(t3, obs, info.n_actions))
     return rows
 
 
@@ -92,8 +101,12 @@ def main() -> None:
     noise_df = read_csvs([Path(args.noise) / str(n) / "eval" / f"{m}.csv"
                           for n in studies.noise_sizes for m in studies.noise_methods])
     figures.plot_noise_size(noise_df, out / "figure7_noise_size.png", boot)
+    t3_rows = table3_rows(Path(args.table3), grid.envs, params)
+    image_note = ("\nImage tasks (" + ", ".join(figures.env_label(r["env"]) for r in t3_rows[len(grid.envs):])
+                  + "): game scores from the opt-in `atari_*` stages; the profile they ran under, with its game "
+                  "length cap, is in `reports/<task>.md`.\n") if len(t3_rows) > len(grid.envs) else ""
     atomic_write_text(out / "table3.md", "# Table 3: environments, demonstrators and random policies\n\n"
-                      + figures.table3_markdown(table3_rows(Path(args.table3), grid.envs)) + "\n")
+                      + figures.table3_markdown(t3_rows) + image_note)
     n_traj = studies.noise_n_traj
     atomic_write_text(out / "summary.md", "# Scaled return in the test environment\n\n"
                       + figures.summary_markdown(with_ablation, boot)

@@ -155,12 +155,12 @@ def test_table3_markdown() -> None:
     row = dict(
         env="cartpole", gym_id="CartPole-v1", obs_dim=4, n_actions=2, expert_algo="PPO",
         expert_mean=500.0, expert_std=0.0, untrained_net_mean=9.3512, untrained_net_std=0.714,
-        uniform_mean=22.456, uniform_std=11.004, paper_random="19.12 ± 1.77", paper_expert="500.00 ± 0.00",
+        uniform_mean=22.456, uniform_std=11.004, episodes=1000, paper_random="19.12 ± 1.77", paper_expert="500.00 ± 0.00",
     )
     md = figures.table3_markdown([row])
     assert md.splitlines()[0] == "| " + " | ".join(figures.TABLE3_HEADER) + " |"
     assert "Random (untrained net, ours)" in md and "Demonstrator (paper)" in md
-    expected = ("CartPole", "`CartPole-v1`", "| 4 | 2 | PPO |", "9.35 ± 0.71", "22.46 ± 11.00", "500.00 ± 0.00")
+    expected = ("CartPole", "`CartPole-v1`", "| 4 | 2 | PPO |", "9.35 ± 0.71", "22.46 ± 11.00", "500.00 ± 0.00 | 1000 |")
     for text in (*expected, "19.12 ± 1.77"):
         assert text in md
 

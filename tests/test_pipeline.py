@@ -23,7 +23,8 @@ pytestmark = pytest.mark.slow
 
 
 CONTROL = ("report", "cross_machine")
-"""The stages whose ancestors are every control-task stage (the grid, the ablation, noise and set-up studies)."""
+"""The stages whose ancestors are every control-task stage (the grid, the ablation, noise and set-up studies),
+and the image tasks' experts (their Table 3 rows)."""
 
 
 def ran_stages(output: str) -> set[str]:
@@ -37,7 +38,8 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 
 
 def control_stages(params) -> set[str]:
-    """The names of every control-task stage for ``params``."""
+    """The names of every control-task stage for ``params``, and of the image tasks' experts (whose Table 3
+    rows the report reads)."""
     envs, methods, studies = list(params.grid.envs), list(params.grid.methods), params.studies
     return ({f"{s}@{e}" for s in ("experts", "demos", "ebm") for e in envs}
             | {f"{s}@{e}-{m}" for s in ("train", "evaluate") for e in envs for m in methods}
@@ -47,6 +49,7 @@ def control_stages(params) -> set[str]:
             | {f"noise_{s}@{n}-{m}" for s in ("train", "evaluate") for n in studies.noise_sizes
                for m in studies.noise_methods}
             | {n for kind in ("data", "train", "evaluate") for n in study_stages(params.studies.setup, kind)}
+            | {f"atari_experts@{t}" for t in params.atari.tasks}
             | {"report", "cross_machine"})
 
 
@@ -63,7 +66,8 @@ def test_full_repro_runs_every_control_task_stage(repo: tuple[Path, str]) -> Non
     members = len(params.grid.n_traj) * params.grid.repetitions
     assert len(table) == 2 * members and set(table.split) == {"test", "train"}
     assert table.scaled_return.notna().all()
-    assert "CartPole" in (root / "reports/table3.md").read_text()
+    table3 = (root / "reports/table3.md").read_text()
+    assert "CartPole" in table3 and "| BeamRider (`BeamRiderNoFrameskip-v4`) | 4×84×84 | 9 | PPO |" in table3
     slice_metrics = OmegaConf.load(root / "metrics/cartpole/bc.json")
     assert set(slice_metrics) == {"test_return", "train_return", "test_action_match"}
     assert len(pd.read_csv(root / "reports/summary.csv")) >= len(envs) * len(methods) * len(params.grid.n_traj)

@@ -331,19 +331,20 @@ TABLE3_HEADER = [
     "Random (untrained net, ours)",
     "Random (uniform actions, ours)",
     "Demonstrator (ours)",
+    "Episodes (ours)",
     "Random (paper)",
     "Demonstrator (paper)",
 ]
 
 
 def table3_markdown_row(t3: dict, obs: int | str, n_actions: int) -> dict:
-    """One row of :func:`table3_markdown` from a task's Table 3 file (``results/.../table3.json``);
+    """One row of :func:`table3_markdown` from a task's Table 3 file (``results/table3/<task>.json``);
     ``obs`` is its observation's size (or shape, for frames)."""
     return {"env": t3["env"], "gym_id": t3["gym_id"], "obs_dim": obs, "n_actions": n_actions,
             "expert_algo": t3["algo"].upper(), "expert_mean": t3["expert"]["mean"], "expert_std": t3["expert"]["std"],
             "untrained_net_mean": t3["untrained_network"]["mean"], "untrained_net_std": t3["untrained_network"]["std"],
             "uniform_mean": t3["uniform"]["mean"], "uniform_std": t3["uniform"]["std"],
-            "paper_random": t3["paper_random"], "paper_expert": t3["paper_expert"]}
+            "episodes": t3["expert"]["episodes"], "paper_random": t3["paper_random"], "paper_expert": t3["paper_expert"]}
 
 
 def table3_markdown(rows: list[dict]) -> str:
@@ -357,6 +358,7 @@ def table3_markdown(rows: list[dict]) -> str:
             _pm(r["untrained_net_mean"], r["untrained_net_std"]),
             _pm(r["uniform_mean"], r["uniform_std"]),
             _pm(r["expert_mean"], r["expert_std"]),
+            str(r["episodes"]),
             str(r["paper_random"]),
             str(r["paper_expert"]),
         ]
