@@ -94,6 +94,26 @@ def test_the_emulators_two_views(rotate: str) -> None:
         assert error_turned < 0.75 * error_plain
 
 
+@pytest.mark.parametrize("life_restart", ["serve", "none"])
+def test_a_lost_life_is_served_again(life_restart: str) -> None:
+    """Holding FIRE never serves BeamRider's next life: with the serve of SB3's episodic-life wrappers
+    the game goes on to its end (every life lost), without it the game stalls after the first loss."""
+    pytest.importorskip("ale_py")
+    env = make_atari_env("BeamRiderNoFrameskip-v4", AtariConfig(noop_max=0, life_restart=life_restart), 0.0)
+    try:
+        env.reset(seed=0)
+        ale, lost, terminated = env.unwrapped.ale, 0, False
+        lives = ale.lives()
+        for _ in range(4000):
+            _, _, terminated, _, _ = env.step(1)  # FIRE, held
+            lost, lives = lost + (ale.lives() < lives), ale.lives()
+            if terminated:
+                break
+    finally:
+        env.close()
+    assert (terminated, lost) == ((True, 3) if life_restart == "serve" else (False, 1))
+
+
 def test_a_pool_stacks_both_views_and_freezes_ended_slots() -> None:
     pytest.importorskip("ale_py")
     from icil.envs.atari import AtariPoolEnv

@@ -104,6 +104,9 @@ class AtariConfig:
     rotate: str = bounded("preprocessed", choices=("preprocessed", "raw"),
                           doc="rotate the 84x84 grey frame, or the raw 210x160 RGB frame before preprocessing")
     fill: int = bounded(0, ge=0, le=255, doc="grey level of the corners a rotation uncovers")
+    life_restart: str = bounded("serve", choices=("serve", "none"),
+                                doc="after a life is lost: 'serve' steps NOOP, FIRE, UP (SB3's EpisodicLifeEnv and "
+                                    "FireResetEnv at each life), 'none' leaves the next serve to the policy")
     max_episode_steps: int = bounded(27_000, ge=1, doc="steps before an episode is cut (108k frames, as SB3's zoo)")
     pool: int = bounded(8, ge=1, doc="episodes played side by side (demonstrations and evaluation)")
     memory_gb: float = bounded(8.0, gt=0.0, doc="bound on a demonstration pool's frames (the machines have 24 GB)")

@@ -1,8 +1,9 @@
 """Atari tasks (BeamRider, appendix E.1): SB3's Atari preprocessing, with two views of every step.
 
 The environment steps the emulator as SB3's ``AtariWrapper`` does (no-op starts, ``frame_skip``
-frames per action with the last two max-pooled, FIRE on reset where the game has it; no episodic
-life and no reward clipping, so an episode is a whole game and its return the game score) and
+frames per action with the last two max-pooled, FIRE on reset where the game has it, and the serve
+of each new life that its episodic-life wrapper makes, ``life_restart``; no episodic life and no
+reward clipping, so an episode is a whole game and its return the game score) and
 returns the frame an imitator sees, rotated by the environment's angle, while ``info["expert_obs"]``
 holds the unrotated frame the expert acts on. Both are [screen, screen] uint8, grey, made by SB3's
 ``WarpFrame`` (the expert's training preprocessing); stacking ``frame_stack`` of them is the
@@ -51,6 +52,37 @@ def require_ale() -> None:
     gym.register_envs(ale_py)
 
 
+class ServeAfterLifeLoss(gym.Wrapper):
+    """After a life is lost and the game goes on, step NOOP, FIRE and UP, as SB3's ``EpisodicLifeEnv``
+    and ``FireResetEnv`` do at each life of an expert's training (and of the zoo's evaluation): games
+    like BeamRider wait for a new press of FIRE to serve the next life, which a policy trained under
+    those wrappers never learnt to make (holding FIRE does not serve). Those steps' rewards are kept."""
+
+    SERVE = (0, 1, 2)
+    """NOOP, FIRE, UP: EpisodicLifeEnv's no-op step, then FireResetEnv's two steps."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._lives = 0
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset(**kwargs)
+        self._lives = self.env.unwrapped.ale.lives()
+        return obs, info
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        lives = self.env.unwrapped.ale.lives()
+        if 0 < lives < self._lives and not (terminated or truncated):
+            for serve in self.SERVE:
+                obs, more, terminated, truncated, info = self.env.step(serve)
+                reward += more
+                if terminated or truncated:
+                    break
+        self._lives = lives
+        return obs, reward, terminated, truncated, info
+
+
 class RotatedViews(gym.Wrapper):
     """Preprocessed frames of a max-pooled, frame-skipped Atari env: the imitator's view rotated by
     ``degrees`` as the observation, the expert's unrotated view in ``info["expert_obs"]``."""
@@ -96,6 +128,8 @@ def make_atari_env(gym_id: str, config: AtariConfig, degrees: float) -> gym.Env:
         env = MaxAndSkipEnv(env, skip=config.frame_skip)
     if "FIRE" in env.unwrapped.get_action_meanings():
         env = FireResetEnv(env)
+        if config.life_restart == "serve":
+            env = ServeAfterLifeLoss(env)
     return RotatedViews(env, config, degrees)
 
 
