@@ -24,7 +24,6 @@ def main() -> None:
     label = figures.env_label(args.env)
     figure = out / f"figure_{args.env}.png"
     figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, boot)
-    frame = (atari.frame_stack, atari.screen_size, atari.screen_size)
     t3 = read_json(Path(args.table3), "Table 3 measurements")
     n_members = len(params.grid.n_traj) * params.grid.repetitions
     text = (f"# {label} (profile `{profile}`)\n\n"
@@ -33,7 +32,7 @@ def main() -> None:
             f"games cut at {atari.max_episode_steps} steps, Table 3's too). "
             f"Training environments' frames turned by {atari.train_angles} degrees, the test environment's by "
             f"{atari.test_angle}; the expert plays the unturned frames.\n\n"
-            "## Table 3 row\n\n" + figures.table3_markdown([figures.table3_markdown_row(t3, "×".join(map(str, frame)),
+            "## Table 3 row\n\n" + figures.table3_markdown([figures.table3_markdown_row(t3, atari.frame_shape,
                                                                 task_info(t3["gym_id"]).n_actions)]) + "\n"
             "## Scaled return in the test environment\n\n" + figures.summary_markdown(df, boot) + "\n"
             f"![{label}]({figure.name})\n")

@@ -34,15 +34,13 @@ def table3_rows(folder: Path, envs: list[str], params: Params) -> list[dict]:
     """Table 3's rows: the control tasks ``envs``, then every other task measured in ``folder`` (an image
     task's ``atari_experts`` stage writes there too, and its committed row stays when the task is off)."""
     others = sorted(path.stem for path in folder.glob("*.json") if path.stem not in envs)
-    for env in others:
-        if env not in params.envs:
-            raise SystemExit(f"error: {folder / env}.json: Table 3 of a task that params.yaml's `envs` does not have")
     rows = []
     for env in [*envs, *others]:
+        if env not in params.envs:
+            raise SystemExit(f"error: {folder / env}.json: Table 3 of a task that params.yaml's `envs` does not have")
         t3 = read_json(folder / f"{env}.json", "Table 3 measurements")
         info, atari = task_info(t3["gym_id"]), params.env(env).atari
-        obs = info.state_dim if atari is None else "×".join(map(str, (atari.frame_stack, atari.screen_size,
-                                                                      atari.screen_size)))
+        obs = info.state_dim if atari is None else atari.frame_shape
         rows.append(figures.table3_markdown_row(t3, obs, info.n_actions))
     return rows
 

@@ -55,3 +55,22 @@ def test_atomic_dir_is_all_or_nothing(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     atomic_write_text(tmp_path / "t.txt", "x")
     assert (tmp_path / "t.txt").read_text() == "x"
+
+
+def test_table3_rows_name_a_stray_task_and_write_frame_shapes(tmp_path: Path) -> None:
+    sys.path.insert(0, str(REPO / "stages"))
+    try:
+        import report
+    finally:
+        sys.path.remove(str(REPO / "stages"))
+    from icil.params import load_params
+
+    params = load_params(REPO / "params.yaml")
+    cartpole = (REPO / "results" / "table3" / "cartpole.json").read_text()
+    (tmp_path / "cartpole.json").write_text(cartpole)
+    (tmp_path / "beamrider.json").write_text(cartpole.replace('"CartPole-v1"', '"BeamRiderNoFrameskip-v4"'))
+    rows = report.table3_rows(tmp_path, ["cartpole"], params)
+    assert [row["obs_dim"] for row in rows] == [4, params.env("beamrider").atari.frame_shape] == [4, "4×84×84"]
+    (tmp_path / "pong.json").write_text(cartpole)
+    with pytest.raises(SystemExit, match=f"{tmp_path / 'pong'}.json: Table 3 of a task"):
+        report.table3_rows(tmp_path, ["cartpole"], params)

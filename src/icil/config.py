@@ -111,6 +111,11 @@ class AtariConfig:
     pool: int = bounded(8, ge=1, doc="episodes played side by side (demonstrations and evaluation)")
     memory_gb: float = bounded(8.0, gt=0.0, doc="bound on a demonstration pool's frames (the machines have 24 GB)")
 
+    @property
+    def frame_shape(self) -> str:
+        """An observation's shape as Table 3 writes it, ``"4×84×84"`` (frames stacked × height × width)."""
+        return "×".join(map(str, (self.frame_stack, self.screen_size, self.screen_size)))
+
 
 @dataclass
 class EnvConfig:
