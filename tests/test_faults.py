@@ -16,6 +16,7 @@ import gzip
 import json
 import os
 import re
+import select
 import signal
 import sqlite3
 import subprocess
@@ -39,8 +40,8 @@ pytestmark = pytest.mark.slow
 
 def stage(name: str, *args: str, cwd: Path, env: dict[str, str] | None = None, timeout: int = 600,
           background: bool = False) -> subprocess.CompletedProcess | subprocess.Popen:
-    cmd = [sys.executable, str(REPO / "stages" / f"{name}.py"), *args, "--params", "params.yaml",
-           "--set", "runtime.progress=false"]
+    cmd = [sys.executable, str(REPO / "stages" / f"{name}.py"), "--set", "runtime.progress=false", *args,
+           "--params", "params.yaml"]  # a later --set runtime.progress in args wins
     if background:
         return subprocess.Popen(cmd, cwd=cwd, env=env or stage_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
@@ -181,15 +182,23 @@ def running(pid: int) -> bool:
         return False
 
 
+def wait_for_text(proc: subprocess.Popen, texts: list[str], seconds: float) -> None:
+    """Read the running ``proc``'s stderr until every one of ``texts`` has appeared in it."""
+    seen, deadline = "", time.monotonic() + seconds
+    while not all(text in seen for text in texts):
+        assert proc.poll() is None and time.monotonic() < deadline, seen[-3000:]
+        if select.select([proc.stderr], [], [], 0.2)[0]:
+            seen += os.read(proc.stderr.fileno(), 65536).decode(errors="replace")
+
+
 def test_kill_9_of_a_stage_with_two_workers_leaves_no_process(workdir: Path) -> None:
     proc = train_bc(workdir, "model", "train.iterations=100000", "runtime.workers=2", "tracking.enabled=false",
-                    background=True)
-    deadline = time.monotonic() + 300
-    while len(children := descendants(proc.pid)) < 2:  # the two workers (and Python's resource tracker)
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.stderr else ""
-        time.sleep(0.2)
-    time.sleep(2)
+                    "runtime.progress=true", background=True)
+    # both workers' progress bars: each worker is past its start (:func:`icil.parallel.start_worker`), which a
+    # loaded machine can take long to reach, since a spawned worker first imports torch
+    wait_for_text(proc, ["[worker 1:", "[worker 2:"], seconds=300)
     children = descendants(proc.pid)
+    assert len(children) >= 2
     proc.kill()
     proc.wait()
     deadline = time.monotonic() + 30
