@@ -20,8 +20,8 @@ envs:
     encoder: {channels: [32, 64, 64], kernels: [8, 4, 3], strides: [4, 2, 1], features: 64, activation: relu}
     decoder: {start: [64, 7, 7], channels: [64, 32], kernels: [3, 4, 8], strides: [1, 2, 4], activation: relu}
     atari: {frame_skip: 4, screen_size: 84, noop_max: 30, frame_stack: 4, train_angles: [10.0, -10.0],
-            test_angle: 0.0, rotate: preprocessed, fill: 0, life_restart: serve, max_episode_steps: 27000, pool: 8,
-            memory_gb: 8.0}
+            test_angle: 0.0, rotate: preprocessed, fill: 0, life_restart: serve, sticky_actions: 0.25,
+            max_episode_steps: 27000, pool: 8, memory_gb: 8.0}
 
 spurious:                   # noise variables = factors x the last 3 state variables
   n_noise: 3

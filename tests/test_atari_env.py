@@ -99,7 +99,8 @@ def test_a_lost_life_is_served_again(life_restart: str) -> None:
     """Holding FIRE never serves BeamRider's next life: with the serve of SB3's episodic-life wrappers
     the game goes on to its end (every life lost), without it the game stalls after the first loss."""
     pytest.importorskip("ale_py")
-    env = make_atari_env("BeamRiderNoFrameskip-v4", AtariConfig(noop_max=0, life_restart=life_restart), 0.0)
+    config = AtariConfig(noop_max=0, life_restart=life_restart, sticky_actions=0.0)
+    env = make_atari_env("BeamRiderNoFrameskip-v4", config, 0.0)
     try:
         env.reset(seed=0)
         ale, lost, terminated = env.unwrapped.ale, 0, False
@@ -112,6 +113,31 @@ def test_a_lost_life_is_served_again(life_restart: str) -> None:
     finally:
         env.close()
     assert (terminated, lost) == ((True, 3) if life_restart == "serve" else (False, 1))
+
+
+def fixed_actions_game(sticky: float, seed: int, steps: int = 600) -> np.ndarray:
+    """The expert's frames uint8 [steps, H, W] of one game without no-op starts, under a fixed cycle of actions."""
+    env = make_atari_env("BeamRiderNoFrameskip-v4", AtariConfig(noop_max=0, sticky_actions=sticky), 0.0)
+    try:
+        _, info = env.reset(seed=seed)
+        frames = [info["expert_obs"]]
+        for t in range(steps - 1):
+            _, _, terminated, truncated, info = env.step([1, 3, 1, 4][t % 4])  # FIRE, RIGHT, FIRE, LEFT
+            frames.append(info["expert_obs"])
+            assert not (terminated or truncated)
+    finally:
+        env.close()
+    return np.stack(frames)
+
+
+def test_sticky_actions_draw_from_the_seed() -> None:
+    """Without no-op starts or sticky actions two seeds play the same game under the same actions; with
+    sticky actions the seeds' games differ, and one seed replays its game exactly."""
+    pytest.importorskip("ale_py")
+    assert np.array_equal(fixed_actions_game(0.0, seed=0), fixed_actions_game(0.0, seed=1))
+    sticky = fixed_actions_game(0.25, seed=0)
+    assert np.array_equal(sticky, fixed_actions_game(0.25, seed=0))
+    assert not np.array_equal(sticky, fixed_actions_game(0.25, seed=1))
 
 
 def test_a_pool_stacks_both_views_and_freezes_ended_slots() -> None:

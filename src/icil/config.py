@@ -107,6 +107,9 @@ class AtariConfig:
     life_restart: str = bounded("serve", choices=("serve", "none"),
                                 doc="after a life is lost: 'serve' steps NOOP, FIRE, UP (SB3's EpisodicLifeEnv and "
                                     "FireResetEnv at each life), 'none' leaves the next serve to the policy")
+    sticky_actions: float = bounded(0.25, ge=0.0, lt=1.0,
+                                    doc="probability that the emulator repeats the previous action at a frame (ALE's "
+                                        "repeat_action_probability; 0.25 as ALE v5): the games' randomness")
     max_episode_steps: int = bounded(27_000, ge=1, doc="steps before an episode is cut (108k frames, as SB3's zoo)")
     pool: int = bounded(8, ge=1, doc="episodes played side by side (demonstrations and evaluation)")
     memory_gb: float = bounded(8.0, gt=0.0, doc="bound on a demonstration pool's frames (the machines have 24 GB)")

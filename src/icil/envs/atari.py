@@ -3,7 +3,9 @@
 The environment steps the emulator as SB3's ``AtariWrapper`` does (no-op starts, ``frame_skip``
 frames per action with the last two max-pooled, FIRE on reset where the game has it, and the serve
 of each new life that its episodic-life wrapper makes, ``life_restart``; no episodic life and no
-reward clipping, so an episode is a whole game and its return the game score) and
+reward clipping, so an episode is a whole game and its return the game score), with ALE's sticky
+actions (``sticky_actions``, drawn from the episode's seed; with the no-op start alone a greedy
+expert's games are nearly all the same) and
 returns the frame an imitator sees, rotated by the environment's angle, while ``info["expert_obs"]``
 holds the unrotated frame the expert acts on. Both are [screen, screen] uint8, grey, made by SB3's
 ``WarpFrame`` (the expert's training preprocessing); stacking ``frame_stack`` of them is the
@@ -121,7 +123,7 @@ def make_atari_env(gym_id: str, config: AtariConfig, degrees: float) -> gym.Env:
     from stable_baselines3.common.atari_wrappers import FireResetEnv, MaxAndSkipEnv, NoopResetEnv
 
     require_ale()
-    env = gym.make(gym_id)
+    env = gym.make(gym_id, repeat_action_probability=config.sticky_actions)
     if config.noop_max > 0:
         env = NoopResetEnv(env, noop_max=config.noop_max)
     if config.frame_skip > 1:
