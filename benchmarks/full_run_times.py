@@ -3,9 +3,11 @@
 Usage: python benchmarks/full_run_times.py [TSV]
 
 Each row of the log is a stage, its start (UTC) and its wall seconds, DVC's overhead included; `#`
-lines note pauses and shared cores, which the sums include. Prints `full_run_hours[<part>]: <h>` for
-the grid (experts to evaluation, also per task), the ablations, the noise study, the MIMIC stages and
-the set-up study per machine.
+lines note pauses and shared cores, which the sums include. A stage that ran more than once (re-run
+after a code change) counts once, with its last run, the one that wrote its committed outputs.
+Prints `full_run_hours[<part>]: <h>` for the grid (experts to evaluation, also per task), the
+ablations, the noise study, the MIMIC stages and the set-up study per machine, then
+`reruns_hours` for the earlier runs left out.
 """
 
 from __future__ import annotations
@@ -31,14 +33,20 @@ def part_of(stage: str) -> str:
 
 def main() -> None:
     log = Path(sys.argv[1]) if len(sys.argv) > 1 else LOG
-    seconds: Counter[str] = Counter()
+    last_run: dict[str, int] = {}
+    reruns = 0
     for line in log.read_text().splitlines():
         if line.strip() and not line.startswith("#"):
             stage, _, wall = line.split("\t")
-            seconds[part_of(stage)] += int(wall)
+            reruns += last_run.get(stage, 0)
+            last_run[stage] = int(wall)
+    seconds: Counter[str] = Counter()
+    for stage, wall in last_run.items():
+        seconds[part_of(stage)] += wall
     seconds["grid"] = sum(v for k, v in seconds.items() if k.startswith("grid "))
     for part in sorted(seconds):
         print(f"full_run_hours[{part}]: {seconds[part] / 3600:.2f}")
+    print(f"reruns_hours: {reruns / 3600:.2f}")
 
 
 if __name__ == "__main__":
