@@ -136,3 +136,21 @@ def test_the_cross_machine_report_says_where_each_machines_rows_ran() -> None:
     assert setup_study.where_it_ran(rows) == ("AVX2, operators torch, cpu (1 of 2 slices); "
                                               "AVX512, operators torch, cpu (1 of 2 slices)")
     assert setup_study.where_it_ran(rows.drop(columns="run_device")) == "not recorded"
+
+
+def test_the_cross_machine_report_gives_the_numbers_behind_a_verdict_that_differs() -> None:
+    """A verdict that holds on one machine and is inconclusive on the other shows both machines' evidence."""
+    clear = pd.concat([members("icil", noisy(0.8)), members("bc", noisy(0.5, seed=1))])
+    level = pd.concat([members("icil", noisy(0.5)), members("bc", noisy(0.5, seed=1))])
+    tables = {m: df.assign(env="cartpole", setup="paper") for m, df in (("native", clear), ("lower", level))}
+    verdicts = {m: setup_study.study_verdicts(t, ["paper"], 0.9, BOOT) for m, t in tables.items()}
+    cells = setup_study.compare_machines(tables["native"], tables["lower"], BOOT)
+    ran = {"native": "AVX512", "lower": "AVX2"}
+    text = setup_study.cross_machine_markdown(cells, verdicts, ("native", "lower"), BOOT, ran)
+    claim_one = next(v for v in verdicts["native"] if v.claim == "icil_above_baselines")
+    assert "## Where the verdicts differ" in text
+    assert f"  - `native` holds: {claim_one.evidence}" in text
+    assert "  - `lower` inconclusive: ICIL 0." in text
+    same = setup_study.cross_machine_markdown(cells, {"native": verdicts["native"], "lower": verdicts["native"]},
+                                              ("native", "lower"), BOOT, ran)
+    assert "Where the verdicts differ" not in same

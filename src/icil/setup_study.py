@@ -175,6 +175,15 @@ def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[c
              "yes" if va[(c, e, s)].verdict == vb[(c, e, s)].verdict else "**no**"] for c, e, s in keys]
     lines += ["## The claims' verdicts on both", "", f"**{same} of {len(keys)} verdicts are the same.**", "",
               *figures.markdown_table(["Claim", "Task", "Set-up", a, b, "Same"], body), ""]
+    differ = [k for k in keys if va[k].verdict != vb[k].verdict]
+    if differ:
+        lines += ["## Where the verdicts differ", "",
+                  "A verdict holds or fails when its interval excludes 0 and is inconclusive when it spans 0; "
+                  "the numbers behind each verdict that differs, on both:", ""]
+        for c, e, s in differ:
+            lines += [f"- {claims.CLAIMS[c]}, {figures.env_label(e)}, set-up `{s}`:",
+                      *[f"  - `{m}` {v[(c, e, s)].verdict}: {v[(c, e, s)].evidence}" for m, v in ((a, va), (b, vb))]]
+        lines.append("")
     return "\n".join(lines)
 
 
