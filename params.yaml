@@ -239,6 +239,8 @@ atari:                      # BeamRider (appendix E.1-E.2), opt-in: the `atari_*
       runtime.device: cuda
       ebm.buffer_size: 1000            # 10k frame stacks per member would take 56 GB (docs/deviations.md)
       evaluate.train_split_envs: [beamrider]
+      methods.icil.w_dyn: 0.01         # L_dyn sums 28,224 pixels: brought to the policy's scale (docs/deviations.md)
+      methods.icil.w_mi: 0.01          # scaled with it: at w_mi 1 MINE's bound runs away on frames
     reduced:                # a 2-core CPU in hours (every reduction of the paper's budget)
       grid.n_traj: [5, 10]
       grid.repetitions: 2
@@ -253,6 +255,8 @@ atari:                      # BeamRider (appendix E.1-E.2), opt-in: the `atari_*
       evaluate.train_episodes: 3
       evaluate.train_split_envs: [beamrider]
       envs.beamrider.atari.max_episode_steps: 5000
+      methods.icil.w_dyn: 0.01         # as in the paper profile
+      methods.icil.w_mi: 0.01
 
 # Where to run: never changes results, so no stage lists these as DVC params.
 runtime:
