@@ -761,6 +761,7 @@ stages:
       python stages/experts.py --env ${item.env} --profile ${atari.profile} --out data/experts/${item.env}
       --table3 results/table3/${item.env}.json
     deps:
+      - experts/${item.env}
       - stages/experts.py
       - src/icil/experts.py
       - src/icil/atari_expert.py

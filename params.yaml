@@ -88,9 +88,9 @@ experts:                    # Table 3 and the demonstrators (SB3, raw state)
       hyperparams: {n_steps: 1024, batch_size: 64, gae_lambda: 0.98, gamma: 0.999, n_epochs: 4, ent_coef: 0.01}
       paper_random: "-452.22 ± 61.24"
       paper_expert: "271.71 ± 17.88"
-    beamrider:              # RL Zoo's Atari PPO (src/icil/atari_expert.py); no pinned expert yet
+    beamrider:              # RL Zoo's Atari PPO (src/icil/atari_expert.py), 2.4 M steps (experts/README.md)
       algo: ppo
-      pretrained: null
+      pretrained: experts/beamrider/model.zip
       max_timesteps: 10000000
       table3_episodes: 100
       paper_random: "754.84 ± 214.85"
@@ -254,7 +254,7 @@ atari:                      # BeamRider (appendix E.1-E.2), opt-in: the `atari_*
       evaluate.test_episodes: 3
       evaluate.train_episodes: 3
       evaluate.train_split_envs: [beamrider]
-      envs.beamrider.atari.max_episode_steps: 5000
+      envs.beamrider.atari.max_episode_steps: 10000   # the pinned expert's longest of 32 games: 4,324 steps
       methods.icil.w_dyn: 0.01         # as in the paper profile
       methods.icil.w_mi: 0.01
 

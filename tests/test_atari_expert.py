@@ -46,3 +46,22 @@ def test_training_resumes_from_its_checkpoint_on_the_whole_budgets_schedule(tmp_
     for name, weights in trained.policy.state_dict().items():
         assert torch.equal(pinned_weights[name], weights), name
     assert first_pin["training"]["timesteps"] == 2048 and len(first_pin["training"]["history"]) == 2
+
+
+def test_the_pinned_beamrider_expert_is_its_training_checkpoint_and_acts(tmp_path: Path) -> None:
+    """experts/beamrider is the committed training checkpoint pinned (the same bytes again), holds the steps
+    its record states and acts on stacked frames as the experts stage uses it."""
+    import numpy as np
+
+    from icil.experts import ExpertPolicy
+
+    repo = Path(__file__).resolve().parents[1]
+    record = json.loads((repo / "experts/beamrider/training.json").read_text())
+    assert pin(repo / "experts/beamrider-training", tmp_path / "pinned") == record
+    assert (tmp_path / "pinned/model.zip").read_bytes() == (repo / "experts/beamrider/model.zip").read_bytes()
+    expert = ExpertPolicy.load(repo / "experts/beamrider/model.zip")
+    assert expert.model.num_timesteps == record["training"]["timesteps"] == record["training"]["history"][-1]["timesteps"]
+    assert expert.obs_shape == (4, 84, 84)
+    frames = np.random.default_rng(0).integers(0, 256, size=(3, 4, 84, 84), dtype=np.uint8)
+    actions = expert.act(frames)
+    assert actions.shape == (3,) and ((actions >= 0) & (actions < expert.model.action_space.n)).all()

@@ -127,7 +127,7 @@ def test_stage_stops_before_any_work_and_names_the_key(tmp_path: Path) -> None:
 def test_an_atari_profile_overrides_the_sections_it_names() -> None:
     reduced = load_params(REPO / "params.yaml", ["atari.tasks=[beamrider]"], profile="reduced")
     assert reduced.grid.repetitions == 2 and reduced.train.iterations == 500
-    assert reduced.envs["beamrider"].atari.max_episode_steps == 5000
+    assert reduced.envs["beamrider"].atari.max_episode_steps == 10000
     assert load_params(REPO / "params.yaml").train.iterations == 10_000  # no profile: the file's own values
     override = load_params(REPO / "params.yaml", ["train.iterations=7"], profile="reduced")
     assert override.train.iterations == 7  # --set beats the profile

@@ -59,7 +59,7 @@ ebm_mimic:
 runtime:
   workers: 1
   progress: false
-atari:                      # BeamRider with a handful of frames: an expert trained for one PPO update
+atari:                      # BeamRider with a handful of frames: an expert trained for one PPO update (not the pinned one)
   tasks: [beamrider]
   methods: [bc, icil]
   profile: tiny
@@ -78,6 +78,7 @@ atari:                      # BeamRider with a handful of frames: an expert trai
       evaluate.train_episodes: 1
       evaluate.train_split_envs: [beamrider]
       experts.untrained_nets: 1
+      experts.agents.beamrider.pretrained: null
       experts.agents.beamrider.max_timesteps: 1024
       experts.agents.beamrider.table3_episodes: 2
       envs.beamrider.atari.max_episode_steps: 30
