@@ -254,7 +254,7 @@ atari:                      # BeamRider (appendix E.1-E.2), opt-in: the `atari_*
       evaluate.test_episodes: 3
       evaluate.train_episodes: 3
       evaluate.train_split_envs: [beamrider]
-      envs.beamrider.atari.max_episode_steps: 10000   # the pinned expert's longest of 32 games: 4,324 steps
+      envs.beamrider.atari.max_episode_steps: 10000   # above the pinned expert's game lengths, so none of its games is cut
       methods.icil.w_dyn: 0.01         # as in the paper profile
       methods.icil.w_mi: 0.01
 
