@@ -23,7 +23,7 @@ def main() -> None:
     boot = Boot(rep.n_boot, rep.confidence, rep.seed)
     label = figures.env_label(args.env)
     figure = out / f"figure_{args.env}.png"
-    figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, boot)
+    figures.plot_train_vs_test(df, figure, args.env, params.atari.methods, boot, label=f"profile {profile}")
     t3 = read_json(Path(args.table3), "Table 3 measurements")
     n_members = len(params.grid.n_traj) * params.grid.repetitions
     text = (f"# {label} (profile `{profile}`)\n\n"

@@ -128,6 +128,18 @@ def test_plot_train_vs_test_skips_absent_methods(df: pd.DataFrame, tmp_path: Pat
     _assert_png(path)
 
 
+def test_plot_train_vs_test_label_goes_in_the_title(df: pd.DataFrame, tmp_path: Path) -> None:
+    """A label (BeamRider's profile) changes the figure; without one it is the same figure each time."""
+    boot = Boot(N_BOOT, 0.95, 0)
+    paths = {name: tmp_path / f"{name}.png" for name in ("plain", "again", "labelled")}
+    figures.plot_train_vs_test(df, paths["plain"], "cartpole", ["bc"], boot)
+    figures.plot_train_vs_test(df, paths["again"], "cartpole", ["bc"], boot)
+    figures.plot_train_vs_test(df, paths["labelled"], "cartpole", ["bc"], boot, label="profile reduced")
+    _assert_png(paths["labelled"])
+    assert paths["plain"].read_bytes() == paths["again"].read_bytes()
+    assert paths["labelled"].read_bytes() != paths["plain"].read_bytes()
+
+
 def test_the_ablation_has_a_panel_and_a_plot_data_block_per_task(df: pd.DataFrame, tmp_path: Path) -> None:
     path = tmp_path / "figure5.png"
     figures.plot_ablation(df, path, ["acrobot", "cartpole"], ["bc", "bc_irm"], Boot(N_BOOT, 0.95, 0))

@@ -4,6 +4,7 @@ label prevalence, spurious-channel agreement, units after conversion."""
 from __future__ import annotations
 
 import itertools
+import time
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,17 @@ def test_both_file_styles_are_written_as_the_release_and_the_demo_are(cohorts: d
         assert list(pd.read_csv(table_path(cohorts["upper_gz"], table), nrows=0).columns) == list(columns)
         assert list(pd.read_csv(table_path(cohorts["lower_csv"], table), nrows=0).columns) == [c.lower() for c in columns]
     assert (cohorts["upper_gz"] / MARKER).exists()
+
+
+def test_a_cohort_written_again_later_has_the_same_bytes(cohorts: dict[str, Path], tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The gzip headers carry no write time, so the stage's output hashes the same on every run."""
+    monkeypatch.setattr(time, "time", lambda: 2_000_000_000.0)  # a run at another time
+    generate(tmp_path, MimicSyntheticConfig(n_subjects=160, file_style="upper_gz", seed=3))
+    first = cohorts["upper_gz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in first.iterdir())
+    for path in first.iterdir():
+        assert (tmp_path / path.name).read_bytes() == path.read_bytes(), path.name
 
 
 def test_both_file_styles_extract_to_the_same_arrays(extracted: dict[str, Extraction]) -> None:

@@ -210,10 +210,10 @@ def plot_scaled_return_vs_ntraj(df: pd.DataFrame, path: str | os.PathLike, boot:
 
 
 def plot_train_vs_test(df: pd.DataFrame, path: str | os.PathLike, env: str, methods: Sequence[str],
-                       boot: Boot = Boot()) -> None:
+                       boot: Boot = Boot(), label: str | None = None) -> None:
     """Figure 6: scaled return against ``n_traj`` for one env; solid = test, dashed = train.
 
-    Methods absent from ``df`` are skipped.
+    Methods absent from ``df`` are skipped; ``label`` (e.g. the profile) goes in the title after the env.
     """
     rows = df[(df["env"] == env) & df["method"].isin(methods)]
     if rows.empty:
@@ -227,7 +227,7 @@ def plot_train_vs_test(df: pd.DataFrame, path: str | os.PathLike, env: str, meth
                 if not part.empty:
                     draw_band(ax, part, method, linestyle)
         reference_lines(ax)
-        ax.set_title(f"{env_label(env)}: train vs test environments")
+        ax.set_title(f"{env_label(env)}{f' ({label})' if label else ''}: train vs test environments")
         ax.set_xticks(sorted(summary["n_traj"].unique()))
         ax.set_xlabel(XLABEL)
         ax.set_ylabel("Scaled return")

@@ -13,6 +13,7 @@ A ``SYNTHETIC.json`` marker in the folder labels everything derived from it as s
 from __future__ import annotations
 
 import gzip
+import io
 import json
 from pathlib import Path
 
@@ -423,12 +424,17 @@ WRITE_ROWS = 500_000
 """Rows converted to text and written at a time (bounds the generator's memory)."""
 
 
+def _gzip_text(path: Path) -> io.TextIOWrapper:
+    """A text stream into a gzip file whose header carries no write time (mtime 0), so equal tables give
+    equal bytes."""
+    return io.TextIOWrapper(gzip.GzipFile(path, "wb", compresslevel=1, mtime=0), newline="")
+
+
 def write_table(df: pd.DataFrame, folder: Path, table: str, style: str) -> Path:
     """Write ``table`` in ``style`` (upper-case gz or lower-case csv headers); returns its path."""
     path = folder / file_name(table, style)
     df = df.reset_index(drop=True)
-    with (gzip.open(path, "wt", compresslevel=1, newline="") if style == "upper_gz"
-          else open(path, "w", newline="")) as fh:
+    with (_gzip_text(path) if style == "upper_gz" else open(path, "w", newline="")) as fh:
         for start in range(0, max(len(df), 1), WRITE_ROWS):
             out = _finish(df.iloc[start:start + WRITE_ROWS], table)
             out["ROW_ID"] += start
