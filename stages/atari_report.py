@@ -38,7 +38,7 @@ def main() -> None:
             f"![{label}]({figure.name})\n")
     atomic_write_text(out / f"{args.env}.md", text)
     with stage_run(params.tracking.enabled, repo_root(), "atari_report", f"atari_report@{args.env}",
-                   {"env": args.env, "profile": profile}, params.tracking.experiment_prefix) as tracker:
+                   {"env": args.env}, params.tracking.experiment_prefix) as tracker:
         for path in (out / f"{args.env}.md", figure):
             tracker.log_artifact(path)
     print(f"atari_report {args.env} (profile {profile}): {len(df)} evaluation rows -> {out}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import pandas as pd
 import pytest
+from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 from pipeline_utils import dvc, make_repo
 from test_pipeline import control_stages, ran_stages
@@ -32,6 +33,12 @@ def test_the_image_task_and_mimic_stages_run_and_a_second_repro_does_nothing(
     assert set(beamrider.split) == {"test", "train"} and len(beamrider) == 2 * params.grid.repetitions
     assert beamrider.mean_return.notna().all() and beamrider.action_match.between(0, 1).all()
     assert "profile `tiny`" in (root / "reports/beamrider.md").read_text()
+    client = MlflowClient(tracking_uri=f"sqlite:///{root / 'mlflow.db'}")
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=50000)
+    profiles = {r.data.tags["dvc.stage"]: r.data.tags.get("profile") for r in runs
+                if "mlflow.parentRunId" not in r.data.tags}
+    assert {s for s, p in profiles.items() if p == "tiny"} == {s for s in expected if s.startswith("atari_")}
+    assert {p for s, p in profiles.items() if not s.startswith("atari_")} == {None}
     mimic = (root / "reports/mimic_table.md").read_text()
     assert "SYNTHETIC" in mimic and "ICIL (paper)" in mimic and "0.855" in mimic
     assert ran_stages(dvc("repro", *TARGETS, cwd=root)) == set()

@@ -59,3 +59,23 @@ def test_a_killed_stages_run_is_marked_killed_next_time(tmp_path: Path, monkeypa
         pass
     statuses = {r.data.tags["mlflow.runName"]: r.info.status for r in client.search_runs([exp.experiment_id])}
     assert statuses == {"train@dies": "KILLED", "train@next": "FINISHED"}
+
+
+def test_tags_of_the_process_reach_every_run_and_child(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """What `setup(..., profile=...)` sets (the Atari profile) tags the stage's run and its member runs."""
+    from mlflow.tracking import MlflowClient
+
+    from icil import tracking
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setattr(tracking, "PROCESS_TAGS", {})
+    with stage_run(True, tmp_path, "train", "train@plain", {"env": "x"}):
+        pass
+    tracking.tag_this_process({"profile": "reduced"})
+    with stage_run(True, tmp_path, "train", "train@profiled", {"env": "x"}) as tracker:
+        tracker.log_children([tracking.ChildRun("member-0", {"seed": "0"}, {}, {"loss": 1.0})])
+    client = MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([client.get_experiment_by_name("icil/train").experiment_id])
+    profiles = {r.data.tags["mlflow.runName"]: r.data.tags.get("profile") for r in runs}
+    assert profiles == {"train@plain": None, "train@profiled": "reduced", "member-0": "reduced"}

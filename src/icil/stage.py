@@ -15,7 +15,7 @@ from icil.atomic import atomic_dir, atomic_write_text  # noqa: F401  (the stage 
 from icil.cluster import ClusterError, connect
 from icil.config import ConfigError
 from icil.params import Params, load_params
-from icil.tracking import stage_name  # noqa: F401  (the stage scripts import it from here)
+from icil.tracking import stage_name, tag_this_process  # noqa: F401  (the stage scripts import stage_name from here)
 from icil.nn import accel
 from icil.nn.device import provenance, resolve_device
 
@@ -90,6 +90,8 @@ def setup(params_path: str, overrides: list[str] | None = None, setup_name: str 
     ``profile`` a profile of the Atari experiment. Exit naming the key on a bad value."""
     try:
         params = load_params(params_path, overrides, setup_name, profile)
+        if profile is not None:
+            tag_this_process({"profile": profile})  # every MLflow run of an Atari stage names its profile
         accel.configure(os.environ.get(accel.ENV_VAR) or params.runtime.operators)
         if params.runtime.executor == "ray" and cluster:
             params.runtime.device = resolve_device(connect(params.runtime), local=False)

@@ -228,6 +228,15 @@ EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 """Opens the experiments in MLflow's classic machine-learning view (runs, metrics, charts)."""
 
 
+PROCESS_TAGS: dict[str, str] = {}
+"""Tags of every stage run this process opens, its children's too (see :func:`tag_this_process`)."""
+
+
+def tag_this_process(tags: Mapping[str, str]) -> None:
+    """Give every later stage run of this process ``tags`` (the Atari profile a stage runs under)."""
+    PROCESS_TAGS.update(tags)
+
+
 def stage_name(default: str) -> str:
     """DVC's name of the running stage (``DVC_STAGE``), else ``default`` (a stage script run by hand)."""
     return os.environ.get("DVC_STAGE") or default
@@ -271,7 +280,7 @@ def _open_run(uri: str, root: Path, family: str, run_name: str, tags: Mapping[st
     experiment_id = _experiment(client, f"{prefix}/{family}")
     base = {"git.commit": git_commit(root), "dvc.stage": os.environ.get("DVC_STAGE", "manual"),
             "dvc.exp": os.environ.get("DVC_EXP_NAME", "workspace"),
-            **{f"run.{k}": v for k, v in stage_provenance().items()}, **tags}
+            **{f"run.{k}": v for k, v in stage_provenance().items()}, **PROCESS_TAGS, **tags}
     mark_dead_runs_killed(client, prefix)
     base.update({"run.host": socket.gethostname(), "run.pid": str(os.getpid())})  # children carry them too
     run = client.create_run(experiment_id, tags={**base, "mlflow.runName": stage_name(run_name)})
