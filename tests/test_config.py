@@ -96,6 +96,8 @@ def test_params_file_spells_every_setting() -> None:
     (lambda d: d["studies"]["setup"].update(switch_methods=["bc", "edm"]), "studies.setup.switch_methods"),
     (lambda d: d["studies"]["setup"].update(machines=["native", "avx1-torch"]), "studies.setup.machines[1]"),
     (lambda d: d["studies"]["setup"].update(reference_machine="laptop"), "studies.setup.reference_machine"),
+    (lambda d: d["studies"]["setup"].update(envs=["cartpole"], compare_envs=["cartpole", "acrobot"]),
+     "studies.setup.compare_envs[1]"),
     (lambda d: d["studies"].update(ablation_envs=["cartpole", "pendulum"]), "studies.ablation_envs[1]"),
 ])
 def test_bad_params_name_the_key(tmp_path: Path, edit, key: str) -> None:

@@ -154,3 +154,7 @@ def test_the_cross_machine_report_gives_the_numbers_behind_a_verdict_that_differ
     same = setup_study.cross_machine_markdown(cells, {"native": verdicts["native"], "lower": verdicts["native"]},
                                               ("native", "lower"), BOOT, ran)
     assert "Where the verdicts differ" not in same
+    assert "not compared here" not in same
+    partial = setup_study.cross_machine_markdown(cells, verdicts, ("native", "lower"), BOOT, ran, ["lunarlander"])
+    assert "Tasks of the study not compared here (`studies.setup.compare_envs` names the compared ones): " \
+           "LunarLander." in partial

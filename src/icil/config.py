@@ -289,6 +289,7 @@ class SetupStudyConfig:
     test_switch_base: str = bounded("paper", doc="the `compared` set-up whose members the `test_switches` reuse")
     machines: list[str] = bounded(["native"], doc="<capability>-<operators> (or `native`) the study runs under")
     reference_machine: str = bounded("native", doc="the machine the report's figure and verdicts use")
+    compare_envs: list[str] = bounded([], doc="tasks the `cross_machine` stage compares; [] = every task of `envs`")
 
 
 @dataclass

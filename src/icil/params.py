@@ -203,6 +203,10 @@ def _check_setup_study(p: Params) -> None:
         if env not in p.envs or env not in p.experts.agents:
             raise ConfigError(f"params.yaml key '{key}.envs[{i}]': {env!r} needs sections under 'envs' and "
                               "'experts.agents'")
+    for i, env in enumerate(study.compare_envs):
+        if env not in study.envs:
+            raise ConfigError(f"params.yaml key '{key}.compare_envs[{i}]': {env!r} is not a task of '{key}.envs' "
+                              f"{study.envs}")
     for group in ("compared", "switches", "test_switches"):
         for i, name in enumerate(getattr(study, group)):
             if name not in study.setups:

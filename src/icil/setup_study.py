@@ -8,6 +8,7 @@ into a table with ``setup`` and ``machine`` columns.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import pandas as pd
@@ -146,9 +147,10 @@ def where_it_ran(df: pd.DataFrame) -> str:
 
 
 def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[claims.Verdict]],
-                           machines: tuple[str, str], boot: Boot, ran: dict[str, str]) -> str:
+                           machines: tuple[str, str], boot: Boot, ran: dict[str, str],
+                           left_out: Sequence[str] = ()) -> str:
     """The cross-machine reproduction: where each machine's rows ran (``ran``: machine -> `where_it_ran`),
-    interval overlap per cell and each claim's verdict on both."""
+    interval overlap per cell and each claim's verdict on both; ``left_out``: the study's tasks not compared."""
     a, b = machines
     n, overlap = len(cells_table), int(cells_table["overlap"].sum())
     lines = [f"# Cross-machine reproduction: `{a}` against `{b}`", "",
@@ -159,6 +161,8 @@ def cross_machine_markdown(cells_table: pd.DataFrame, verdicts: dict[str, list[c
              "Where the rows ran, as each evaluation recorded it (torch's CPU capability, our operators or "
              "torch's, device; a slice is one task, set-up and method):", "",
              *[f"- `{m}`: {ran[m]}" for m in machines], "",
+             *([f"Tasks of the study not compared here (`studies.setup.compare_envs` names the compared ones): "
+                f"{', '.join(figures.env_label(e) for e in left_out)}.", ""] if left_out else []),
              f"**{overlap} of {n} cells' intervals overlap**; largest difference of means "
              f"{cells_table['difference'].abs().max():.3g}.", ""]
     apart = cells_table[~cells_table["overlap"]]

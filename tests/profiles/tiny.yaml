@@ -44,6 +44,7 @@ studies:
     test_switches: [released_factor_test]
     test_switch_base: released
     switch_methods: [bc]
+    compare_envs: []        # every task of the study
 mimic:                      # a synthetic cohort of ~70 stays in the demo's file style
   methods: [bc, icil]
   repetitions: 2
