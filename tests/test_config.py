@@ -135,6 +135,22 @@ def test_an_atari_profile_overrides_the_sections_it_names() -> None:
     assert override.train.iterations == 7  # --set beats the profile
 
 
+def test_the_paper_profile_is_the_papers_budget_on_a_gpu() -> None:
+    """BeamRider's `paper` profile: appendix E.2's 50 members, 10,000 iterations and 300 games, on CUDA;
+    without a GPU its device stops the stage naming the key."""
+    import torch
+
+    from icil.nn.device import resolve_device
+
+    paper = load_params(REPO / "params.yaml", ["atari.tasks=[beamrider]"], profile="paper")
+    assert len(paper.grid.n_traj) * paper.grid.repetitions == 50
+    assert (paper.train.iterations, paper.evaluate.test_episodes, paper.runtime.device) == (10_000, 300, "cuda")
+    assert paper.envs["beamrider"].atari.max_episode_steps == 27_000
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match=re.escape("'runtime.device'")):
+            resolve_device(paper.runtime.device)
+
+
 @pytest.mark.parametrize("edit, profile, key", [
     (lambda d: None, "nonexistent", "atari.profiles.nonexistent"),
     (lambda d: d["atari"]["profiles"]["reduced"].update({"train.iterationz": 3}), "reduced", "atari.profiles.reduced"),
