@@ -60,6 +60,8 @@ def test_a_missing_ale_py_names_the_package(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setitem(sys.modules, "ale_py", None)
     with pytest.raises(RuntimeError, match="ale-py"):
         require_ale()
+    with pytest.raises(ConfigError, match=r"'atari.tasks'.*ale-py"):  # the params check, before any work
+        load_params(REPO / "params.yaml", ["atari.tasks=[beamrider]"])
 
 
 @pytest.mark.parametrize("rotate", ["preprocessed", "raw"])

@@ -157,6 +157,8 @@ def test_the_paper_profile_is_the_papers_budget_on_a_gpu() -> None:
     (lambda d: d["atari"].update(tasks=["cartpole"]), None, "atari.tasks[0]"),
     (lambda d: d["atari"].update(tasks=["beamrider"], methods=["nope"]), None, "atari.methods[0]"),
     (lambda d: d["atari"].update(tasks=["beamrider"], profile="gpu"), None, "atari.profile"),
+    (lambda d: d["atari"].update(tasks=["beamrider"]) or d["envs"]["beamrider"].update(gym_id="BeamRidrNoFrameskip-v4"),
+     None, "envs.beamrider.gym_id"),
 ])
 def test_a_bad_atari_experiment_names_the_key(tmp_path: Path, edit, profile: str | None, key: str) -> None:
     path = write_params(tmp_path, edit)

@@ -243,6 +243,8 @@ def _check_atari(p: Params) -> None:
     if exp.tasks and exp.profile not in exp.profiles:
         raise ConfigError(f"params.yaml key 'atari.profile': {exp.profile!r} is not one of atari.profiles "
                           f"({sorted(exp.profiles)})")
+    if exp.tasks:
+        _check_atari_games(p)
     for name, env in p.envs.items():
         if env.atari is None:
             continue
@@ -253,6 +255,23 @@ def _check_atari(p: Params) -> None:
             if abs(angle) > MAX_ROTATION_DEGREES:
                 raise ConfigError(f"params.yaml key '{key}[{i}]': {angle} is outside "
                                   f"[-{MAX_ROTATION_DEGREES}, {MAX_ROTATION_DEGREES}] degrees")
+
+
+def _check_atari_games(p: Params) -> None:
+    """ale-py is installed and has each Atari task's game (its ROMs ship with it), before any work."""
+    import gymnasium
+
+    from icil.envs.atari import require_ale
+
+    try:
+        require_ale()
+    except RuntimeError as err:
+        raise ConfigError(f"params.yaml key 'atari.tasks': {err}") from None
+    for task in p.atari.tasks:
+        gym_id = p.envs[task].gym_id
+        if gym_id not in gymnasium.registry:
+            raise ConfigError(f"params.yaml key 'envs.{task}.gym_id': {gym_id!r} is not a game of the installed "
+                              "ale-py, whose ROMs ship with it (e.g. BeamRiderNoFrameskip-v4)")
 
 
 def training_keys(spec: SpuriousConfig) -> dict[str, Any]:
