@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The checks that need a GPU machine, in one short run (about 8 minutes): the CUDA tests, the CUDA
-# throughput lines of the training benchmark, and the engine's tests on that machine's CPU (our
-# operators at its best capability, AVX-512 where it has it). Run from the repository root there;
+# throughput lines of the training benchmark and of BeamRider's convolutional members, and the
+# engine's tests on that machine's CPU (our operators at its best capability, AVX-512 where it has
+# it). Run from the repository root there;
 # it writes its logs under $OUT (default /tmp/device_checks).
 #
 # The GPU machine has PyTorch but no index to install from: carry the wheels of the packages it
@@ -34,6 +35,10 @@ echo "== training benchmark (CPU ratios and cuda_member_iterations_per_s)"
 timeout 300 "$PY" benchmarks/train_throughput.py --methods bc icil --iterations 300 --rounds 1 \
   --sequential-sample 2 --icil-iterations 300 --cuda-iterations 500 2>&1 | tee "$OUT/benchmark.log" \
   | grep -E "^cpu_capability|^operators|speedup|cuda_member|same results"
+
+echo "== BeamRider's convolutional members on the GPU (cnn_member_iterations_per_s)"
+timeout 120 "$PY" benchmarks/cnn_throughput.py --iterations 20 --device cuda 2>&1 | tee "$OUT/cnn_benchmark.log" \
+  | grep -E "^machine|cnn_member"
 
 echo "== the engine's tests on this CPU (our operators where they build)"
 timeout 300 "$PY" -m pytest -q -p no:cacheprovider -n 8 tests/test_accel.py tests/test_methods_contract.py \
