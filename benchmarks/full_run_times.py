@@ -6,7 +6,7 @@ Each row of the log is a stage, its start (UTC) and its wall seconds, DVC's over
 lines note pauses and shared cores, which the sums include. A stage that ran more than once (re-run
 after a code change) counts once, with its last run, the one that wrote its committed outputs.
 Prints `full_run_hours[<part>]: <h>` for the grid (experts to evaluation, also per task), the
-ablations, the noise study, the MIMIC stages and the set-up study per machine, then
+ablations, the noise study, the MIMIC stages and the set-up study per machine and per task, then
 `reruns_hours` for the earlier runs left out.
 """
 
@@ -27,7 +27,8 @@ def part_of(stage: str) -> str:
     if kind in ("experts", "demos", "ebm", "train", "evaluate"):
         return f"grid {next(t for t in TASKS if item == t or item.startswith(f'{t}-'))}"
     if kind.startswith(("setup_", "switch_", "test_switch_")):
-        return f"setup study {re.match(r'native|[a-z0-9]+-[a-z]+', item)[0]}"
+        machine = re.match(r'native|[a-z0-9]+-[a-z]+', item)[0]
+        return f"setup study {machine} {item[len(machine) + 1:].split('-')[0]}"
     return kind.split("_")[0].replace("ablation", "ablations").replace("noise", "noise study")
 
 
@@ -44,6 +45,8 @@ def main() -> None:
     for stage, wall in last_run.items():
         seconds[part_of(stage)] += wall
     seconds["grid"] = sum(v for k, v in seconds.items() if k.startswith("grid "))
+    for machine in {k.split()[2] for k in seconds if k.startswith("setup study ")}:
+        seconds[f"setup study {machine}"] = sum(v for k, v in seconds.items() if k.startswith(f"setup study {machine} "))
     for part in sorted(seconds):
         print(f"full_run_hours[{part}]: {seconds[part] / 3600:.2f}")
     print(f"reruns_hours: {reruns / 3600:.2f}")
