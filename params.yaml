@@ -229,7 +229,7 @@ studies:                    # appendix F
     switch_methods: [bc, icil]          # under switches and test_switches
     machines: [native, lower-torch]  # the study once per machine: native, and one CPU capability lower
     reference_machine: native        # with our operators off (the cross-machine reproduction)
-    compare_envs: [acrobot, cartpole]   # the tasks `cross_machine` compares ([] = every task): LunarLander's lower-torch paper set-up is still to run
+    compare_envs: []                 # the tasks `cross_machine` compares ([] = every task of `envs`)
 
 atari:                      # BeamRider (appendix E.1-E.2), opt-in: the `atari_*` stages run for these tasks
   tasks: []                 # [beamrider] turns it on (`dvc exp run -S 'atari.tasks=[beamrider]'`)
